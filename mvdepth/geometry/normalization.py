@@ -1,0 +1,105 @@
+"""Scene normalisation of the paper's depth experiment (appendix "Modified Depth Loss").
+
+The reference camera (frame 0) becomes the identity and the scene is scaled so that the mean
+distance of the other camera centres to frame 0's centre is 1; depths are scaled by the same
+factor. This gives the model a scale it can know from its inputs alone (unlike VGGT's mean-depth
+normalisation, which needs the valid-pixel mask). When all centres coincide (a pure rotation, or a
+single frame) the scale falls back to the mean distance of the valid depth points to frame 0's
+centre.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from mvdepth.geometry.camera import camera_centers, depth_to_world_points, invert_extrinsics
+
+RULE_CAMERAS = "camera_centers"
+RULE_DEPTH = "depth_points"
+
+
+@dataclass
+class NormalizedScene:
+    """Result of :func:`normalize_scene`.
+
+    Attributes:
+        extrinsics: ``(..., S, 4, 4)`` world-to-camera with frame 0 the identity, rescaled.
+        depth: ``(..., S, H, W)`` depth multiplied by ``scale`` (``None`` if none was given).
+        scale: ``(...)`` factor that maps input lengths to normalised lengths.
+        rule: which rule set the scale, :data:`RULE_CAMERAS` or :data:`RULE_DEPTH`; a string for
+            unbatched input ``(S, ...)``, a list of strings (one per batch element) otherwise.
+    """
+
+    extrinsics: Tensor
+    depth: Tensor | None
+    scale: Tensor
+    rule: str | list[str]
+
+
+def normalize_scene(
+    extrinsics: Tensor,
+    depth: Tensor | None = None,
+    valid: Tensor | None = None,
+    intrinsics: Tensor | None = None,
+    *,
+    min_distance: float = 1e-6,
+) -> NormalizedScene:
+    """Make frame 0 the identity and scale the mean distance of the other centres to 1.
+
+    Args:
+        extrinsics: ``(S, 4, 4)`` or ``(B, S, 4, 4)`` world-to-camera.
+        depth: optional ``(..., S, H, W)`` z-depth, scaled with the scene; also used by the
+            fallback rule.
+        valid: optional ``(..., S, H, W)`` bool mask of depth pixels to trust (default: depth > 0).
+        intrinsics: ``(..., S, 3, 3)`` pixels; needed only for the fallback rule.
+        min_distance: centres closer than this (in input units) count as coinciding.
+
+    Raises:
+        ValueError: if all centres coincide and there is no valid depth to fall back on.
+    """
+    unbatched = extrinsics.ndim == 3
+    if unbatched:
+        extrinsics = extrinsics.unsqueeze(0)
+        depth = None if depth is None else depth.unsqueeze(0)
+        valid = None if valid is None else valid.unsqueeze(0)
+        intrinsics = None if intrinsics is None else intrinsics.unsqueeze(0)
+    if extrinsics.ndim != 4 or extrinsics.shape[-2:] != (4, 4):
+        raise ValueError(
+            f"extrinsics must have shape (S, 4, 4) or (B, S, 4, 4), got {tuple(extrinsics.shape)}"
+        )
+
+    # New world frame = camera 0: x_world_old = inv(E_0) x_new, so E_s' = E_s inv(E_0).
+    relative = extrinsics @ invert_extrinsics(extrinsics[:, :1])
+    centers = camera_centers(relative)  # frame 0's centre is now the origin
+    distance = centers[:, 1:].norm(dim=-1).mean(dim=-1) if extrinsics.shape[1] > 1 else None
+
+    scale = torch.empty(extrinsics.shape[0], dtype=extrinsics.dtype, device=extrinsics.device)
+    rules = []
+    for b in range(extrinsics.shape[0]):
+        if distance is not None and distance[b] > min_distance:
+            scale[b] = 1.0 / distance[b]
+            rules.append(RULE_CAMERAS)
+            continue
+        if depth is None or intrinsics is None:
+            raise ValueError(
+                "camera centres coincide (pure rotation or a single frame): normalising needs "
+                "depth and intrinsics for the fallback rule"
+            )
+        mask = (depth[b] > 0) if valid is None else (valid[b] & (depth[b] > 0))
+        if not mask.any():
+            raise ValueError("camera centres coincide and depth has no valid pixel to fall back on")
+        points = depth_to_world_points(depth[b], relative[b], intrinsics[b])
+        scale[b] = 1.0 / points[mask].norm(dim=-1).mean()
+        rules.append(RULE_DEPTH)
+
+    normalized = relative.clone()
+    normalized[..., :3, 3] = relative[..., :3, 3] * scale[:, None, None]
+    scaled_depth = None if depth is None else depth * scale[:, None, None, None]
+    if unbatched:
+        return NormalizedScene(
+            normalized[0], None if scaled_depth is None else scaled_depth[0], scale[0], rules[0]
+        )
+    return NormalizedScene(normalized, scaled_depth, scale, rules)

@@ -1,0 +1,413 @@
+"""Fast multi-view attention with a camera-aware positional encoding.
+
+Every encoding here is a per-token linear (or, for tAdd, affine) map ``D_t`` such that
+
+    scores_ij = q_i^T D_i D_j^-1 k_j / sqrt(d),   out_i = sum_j softmax_j(scores_ij) D_i D_j^-1 v_j
+
+(qk and vo streams may use different maps). Because ``D_i`` does not depend on ``j`` it can be
+applied to ``q``, ``k`` and ``v`` before, and to the output after, one ordinary
+``scaled_dot_product_attention`` call: extra work is ``O(N d)``, nothing is ``N x N``, and fused
+flash / memory-efficient kernels stay usable (GTA, PRoPE and DPPE all use this trick).
+
+Per matrix stream with matrix ``M`` per frame: ``q' = M_i^T q``, ``k' = M_j^-1 k``,
+``v' = M_j^-1 v``, ``out = M_i out'``. RoPE is the matrix stream with ``M = R(theta)^T``.
+tAdd (6-blocks ``[rot | trans]``): ``v_rot <- A_j^-1 v_rot``, ``v_trans <- v_trans - b_j``,
+``out_rot <- A_i out_rot``, ``out_trans <- out_trans + b_i``; on queries/keys (the authors' code)
+``q_rot <- A_i^T q_rot``, ``k_rot <- A_j^-1 k_rot`` and both translations ``- b``.
+
+All per-frame matrices and RoPE tables are built once in :class:`PEContext`; a model builds one
+context per forward and shares it across its layers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from mvdepth.geometry.camera import (
+    invert_intrinsics,
+    normalized_intrinsics,
+    rotation_translation,
+    validate_cameras,
+)
+from mvdepth.pe.rope import ROPE_BASE, apply_rope, grid_positions, rope_tables
+from mvdepth.pe.spec import CameraTerm, EncodingSpec, StreamSpec, resolve_encoding
+
+
+@dataclass
+class _Affine:
+    """Per-frame affine camera part ``x -> A x + b`` in right-multiplication form.
+
+    ``right`` is ``A^T`` with shape ``(B, 1, S, 1, 4|3, 4|3)``: blocks are row vectors, so
+    ``x @ A^T = (A x)^T``. ``offset`` (tAdd only) is ``b`` with shape ``(B, 1, S, 1, 1, 3)``.
+    """
+
+    right: Tensor
+    offset: Tensor | None = None
+
+
+def _broadcast(per_frame: Tensor) -> Tensor:
+    """``(B, S, ...)`` -> ``(B, 1, S, 1, ...)`` to broadcast over heads and tokens."""
+    return per_frame[:, None, :, None]
+
+
+class _StreamTransforms:
+    """Transforms of one stream for its two roles: (q, k) for qk, (v, o) for vo."""
+
+    def __init__(
+        self,
+        stream: StreamSpec,
+        role: str,
+        head_dim: int,
+        cameras: _FrameCameras | None,
+        rope: tuple[Tensor, Tensor] | None,
+    ):
+        self.stream = stream
+        self.is_vo = role == "vo"
+        self.camera_dims, self.rope_dims = stream.layout(head_dim)
+        self.rope = rope
+        self.first: _Affine | None = None  # applied to q (qk) or v (vo)
+        self.second: _Affine | None = None  # applied to k (qk) or out (vo)
+        if stream.camera is not None and cameras is not None:
+            self.first, self.second = cameras.affines(stream.camera, role)
+
+    def apply(self, x: Tensor, which: str, with_camera: bool) -> Tensor:
+        """Apply the ``first`` or ``second`` transform to ``x (B, h, S, T, D)``."""
+        parts = []
+        c, r = self.camera_dims, self.rope_dims
+        affine = self.first if which == "first" else self.second
+        if c:
+            cam = x[..., :c]
+            if with_camera and affine is not None:
+                cam = _apply_affine(cam, affine, self.stream.camera)
+            parts.append(cam)
+        if r:
+            cos, sin = self.rope
+            # vo stream's second transform is the output: rotate back by token i's inverse.
+            inverse = which == "second" and self.is_vo
+            parts.append(apply_rope(x[..., c : c + r], cos, sin, inverse=inverse))
+        if c + r < x.shape[-1]:
+            parts.append(x[..., c + r :])
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
+
+
+def _apply_affine(x: Tensor, affine: _Affine, camera: CameraTerm) -> Tensor:
+    """Apply a per-frame camera part to ``x (B, h, S, T, c)``."""
+    B, h, S, T, c = x.shape
+    if camera.kind != "tadd":
+        blocks = x.reshape(B, h, S, T * (c // 4), 4)
+        return (blocks @ affine.right[:, :, :, 0]).view(B, h, S, T, c)
+    usable = c - c % 6
+    blocks = x[..., :usable].unflatten(-1, (usable // 6, 6))
+    rot = blocks[..., :3] @ affine.right
+    trans = blocks[..., 3:] + affine.offset
+    out = torch.cat([rot, trans], dim=-1).flatten(-2)
+    if usable < c:  # the trailing (c mod 6) dims pass through, as in the authors' code
+        out = torch.cat([out, x[..., usable:]], dim=-1)
+    return out
+
+
+class _FrameCameras:
+    """Per-frame camera quantities, built once: ``Kn``, ``R``, ``t`` and their inverses."""
+
+    def __init__(self, viewmats: Tensor, intrinsics: Tensor, image_size: tuple[int, int]):
+        self.rotation, self.translation = rotation_translation(viewmats)
+        self.kn = normalized_intrinsics(intrinsics, image_size)
+        self.kn_inv = invert_intrinsics(self.kn)
+        self._cache: dict[tuple, tuple[_Affine, _Affine]] = {}
+
+    def linear(self, parts: str) -> tuple[Tensor, Tensor]:
+        """``A`` and ``A^-1`` (each ``(B, S, 3, 3)``) of ``X`` built from ``parts``."""
+        eye = torch.eye(3, dtype=self.kn.dtype, device=self.kn.device)
+        a = eye.expand_as(self.kn)
+        a_inv = a
+        if "R" in parts:
+            a, a_inv = self.rotation, self.rotation.transpose(-1, -2)
+        if "K" in parts:
+            a, a_inv = self.kn @ a, a_inv @ self.kn_inv
+        return a, a_inv
+
+    def offset(self, parts: str) -> Tensor:
+        """``b`` ``(B, S, 3)`` of ``X`` built from ``parts``: ``Kn t``, ``t`` or zero."""
+        if "t" not in parts:
+            return torch.zeros_like(self.translation)
+        if "K" in parts:
+            return (self.kn @ self.translation.unsqueeze(-1)).squeeze(-1)
+        return self.translation
+
+    def matrix(self, parts: str) -> tuple[Tensor, Tensor]:
+        """``X`` and ``X^-1``, each ``(B, S, 4, 4)``, with ``X = [[A, b], [0, 1]]``."""
+        a, a_inv = self.linear(parts)
+        b = self.offset(parts)
+        x = torch.zeros(*a.shape[:-2], 4, 4, dtype=a.dtype, device=a.device)
+        x_inv = torch.zeros_like(x)
+        x[..., :3, :3], x[..., :3, 3], x[..., 3, 3] = a, b, 1.0
+        x_inv[..., :3, :3] = a_inv
+        x_inv[..., :3, 3] = -(a_inv @ b.unsqueeze(-1)).squeeze(-1)
+        x_inv[..., 3, 3] = 1.0
+        return x, x_inv
+
+    def affines(self, camera: CameraTerm, role: str) -> tuple[_Affine, _Affine]:
+        """Right-multiplication transforms (first, second) of a camera term for a role."""
+        key = (camera, role)
+        if key in self._cache:
+            return self._cache[key]
+        if camera.kind == "tadd":
+            a, a_inv = self.linear(camera.parts)
+            # Shapes (B, 1, S, 1, 3, 3) and (B, 1, S, 1, 1, 3) against 6-blocks (B, h, S, T, n, 3).
+            b = _broadcast(self.offset(camera.translation))[..., None, :]
+            a, a_inv = _broadcast(a), _broadcast(a_inv)
+            if role == "qk":  # q_rot <- A^T q_rot, k_rot <- A^-1 k_rot, both trans - b
+                result = (_Affine(a, -b), _Affine(a_inv.transpose(-1, -2), -b))
+            else:  # v_rot <- A^-1 v_rot, v_trans - b; out_rot <- A out_rot, out_trans + b
+                result = (_Affine(a_inv.transpose(-1, -2), -b), _Affine(a.transpose(-1, -2), b))
+        else:
+            x, x_inv = self.matrix(camera.parts)
+            if camera.kind == "dual":  # M = X^-T: M^T = X^-1, M^-1 = X^T
+                m, m_inv = x_inv.transpose(-1, -2), x.transpose(-1, -2)
+            else:
+                m, m_inv = x, x_inv
+            # Right-multiplication forms: q' = M^T q -> q @ M; k' = M^-1 k -> k @ M^-T;
+            # v' = M^-1 v -> v @ M^-T; out' = M out -> out @ M^T.
+            first = m if role == "qk" else m_inv.transpose(-1, -2)
+            second = m_inv.transpose(-1, -2) if role == "qk" else m.transpose(-1, -2)
+            result = (_Affine(_broadcast(first)), _Affine(_broadcast(second)))
+        self._cache[key] = result
+        return result
+
+
+class PEContext:
+    """Everything an encoding needs for one forward pass, built once and shared by all layers.
+
+    Args:
+        encoding: a preset name (see :data:`mvdepth.pe.ENCODINGS`), a ``{"qk", "vo"}`` mapping or
+            an :class:`~mvdepth.pe.spec.EncodingSpec`.
+        head_dim: per-head dim ``D`` of the attention this context serves.
+        viewmats: ``(B, S, 4, 4)`` world-to-camera, OpenCV axes. Required when the encoding
+            uses cameras.
+        intrinsics: ``(B, S, 3, 3)`` in pixels of an image of size ``image_size``.
+        image_size: ``(H, W)`` of the image the intrinsics refer to.
+        grid_size: ``(h, w)`` patch grid of one frame.
+        num_special_tokens: per-frame tokens before the patches (camera, registers); they use
+            their frame's camera and RoPE position ``(0, 0)``.
+        dtype: precision of the matrices and tables; default float32, or the cameras' precision
+            if higher.
+        device: where the tables live; default ``viewmats.device``, else the CPU.
+        validate: check the cameras (one device sync); turn off only for trusted inputs.
+
+    Token layout: frame-major, inside a frame the special tokens first, then the patches
+    row-major; ``T = num_special_tokens + h * w`` tokens per frame.
+    """
+
+    def __init__(
+        self,
+        encoding: str | EncodingSpec | Mapping,
+        *,
+        head_dim: int,
+        grid_size: tuple[int, int],
+        viewmats: Tensor | None = None,
+        intrinsics: Tensor | None = None,
+        image_size: tuple[int, int] | None = None,
+        num_special_tokens: int = 0,
+        dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+        validate: bool = True,
+    ):
+        self.spec = resolve_encoding(encoding)
+        self.spec.check_head_dim(head_dim)
+        self.head_dim = head_dim
+        self.grid_size = _check_size(grid_size, "grid_size")
+        if not isinstance(num_special_tokens, int) or num_special_tokens < 0:
+            raise ValueError(f"num_special_tokens must be an int >= 0, got {num_special_tokens!r}")
+        self.num_special_tokens = num_special_tokens
+        self.tokens_per_frame = num_special_tokens + self.grid_size[0] * self.grid_size[1]
+        self.num_frames: int | None = None
+        self.batch_size: int | None = None
+
+        cameras = None
+        if self.spec.uses_cameras:
+            if viewmats is None or intrinsics is None or image_size is None:
+                raise ValueError(
+                    f"encoding '{self.spec}' uses cameras: pass viewmats, intrinsics and image_size"
+                )
+            if viewmats.ndim != 4 or viewmats.shape[-2:] != (4, 4):
+                raise ValueError(f"viewmats must be (B, S, 4, 4), got {tuple(viewmats.shape)}")
+            image_size = _check_size(image_size, "image_size")
+            if validate:
+                validate_cameras(viewmats, intrinsics, extrinsics_name="viewmats")
+            elif intrinsics.shape != viewmats.shape[:-2] + (3, 3):
+                raise ValueError(
+                    f"intrinsics must be {tuple(viewmats.shape[:-2]) + (3, 3)}, "
+                    f"got {tuple(intrinsics.shape)}"
+                )
+            self.batch_size, self.num_frames = viewmats.shape[:2]
+            dtype = dtype or _promote(viewmats.dtype)
+            device = device or viewmats.device
+            cameras = _FrameCameras(viewmats.to(dtype), intrinsics.to(dtype), image_size)
+        dtype = dtype or torch.float32
+        self.dtype = dtype
+        self.device = torch.device(device or "cpu")
+
+        positions = grid_positions(self.grid_size, num_special_tokens, device=self.device)
+        tables: dict[int, tuple[Tensor, Tensor]] = {}
+        for stream in (self.spec.qk, self.spec.vo):
+            dims = stream.layout(head_dim)[1]
+            if dims and dims not in tables:
+                tables[dims] = rope_tables(positions, dims, base=ROPE_BASE, dtype=dtype)
+        self.qk = _StreamTransforms(
+            self.spec.qk, "qk", head_dim, cameras, tables.get(self.spec.qk.layout(head_dim)[1])
+        )
+        self.vo = _StreamTransforms(
+            self.spec.vo, "vo", head_dim, cameras, tables.get(self.spec.vo.layout(head_dim)[1])
+        )
+
+    # -- public attention entry points -------------------------------------------------------
+
+    def attention(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+        """Global attention over all frames.
+
+        Args:
+            q, k, v: ``(B, heads, S * T, D)``, tokens frame-major.
+
+        Returns:
+            ``(B, heads, S * T, D)`` in ``q``'s dtype.
+        """
+        B, h, N, D = self._check_qkv(q, k, v)
+        T = self.tokens_per_frame
+        if N % T:
+            raise ValueError(f"q has {N} tokens, not a multiple of tokens_per_frame = {T}")
+        S = N // T
+        if self.num_frames is not None and (B, S) != (self.batch_size, self.num_frames):
+            raise ValueError(
+                f"q has batch {B} x {S} frames but the cameras are "
+                f"{self.batch_size} x {self.num_frames}"
+            )
+        shape5 = (B, h, S, T, D)
+        out = self._attend(q.view(shape5), k.view(shape5), v.view(shape5), with_camera=True)
+        return out.view(B, h, N, D)
+
+    def frame_attention(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+        """Attention inside each frame (VGGT's frame blocks).
+
+        Args:
+            q, k, v: ``(B * S, heads, T, D)``, one frame per batch row.
+
+        All tokens of a row share one camera, so camera parts that cancel exactly
+        (:attr:`EncodingSpec.camera_cancels_within_frame`) are skipped; only RoPE remains.
+        """
+        BS, h, T, D = self._check_qkv(q, k, v)
+        if T != self.tokens_per_frame:
+            raise ValueError(f"q has {T} tokens per frame, expected {self.tokens_per_frame}")
+        if self.spec.camera_cancels_within_frame or self.num_frames is None:
+            shape5 = (BS, h, 1, T, D)
+            out = self._attend(q.view(shape5), k.view(shape5), v.view(shape5), with_camera=False)
+            return out.view(BS, h, T, D)
+        B, S = self.batch_size, self.num_frames
+        if BS != B * S:
+            raise ValueError(f"q has {BS} rows, expected batch x frames = {B * S}")
+
+        def to5(x: Tensor) -> Tensor:
+            return x.view(B, S, h, T, D).transpose(1, 2)
+
+        out = self._attend(to5(q), to5(k), to5(v), with_camera=True)
+        return out.transpose(1, 2).reshape(BS, h, T, D)
+
+    # -- internals ---------------------------------------------------------------------------
+
+    def _check_qkv(self, q: Tensor, k: Tensor, v: Tensor) -> tuple[int, ...]:
+        if q.ndim != 4:
+            raise ValueError(
+                f"q must be 4-D (batch, heads, tokens, head_dim), got {tuple(q.shape)}"
+            )
+        if k.shape != q.shape or v.shape != q.shape:
+            raise ValueError(
+                f"q, k, v must have the same shape, got {tuple(q.shape)}, {tuple(k.shape)}, "
+                f"{tuple(v.shape)}"
+            )
+        if q.shape[-1] != self.head_dim:
+            raise ValueError(f"q has head dim {q.shape[-1]}, context built for {self.head_dim}")
+        return tuple(q.shape)
+
+    def _attend(self, q: Tensor, k: Tensor, v: Tensor, *, with_camera: bool) -> Tensor:
+        dtype = q.dtype
+        work = torch.promote_types(dtype, self.dtype)
+        qk, vo = self.qk, self.vo
+        if not qk.stream.is_identity:
+            q = qk.apply(q.to(work), "first", with_camera).to(dtype)
+            k = qk.apply(k.to(work), "second", with_camera).to(dtype)
+        if not vo.stream.is_identity:
+            v = vo.apply(v.to(work), "first", with_camera).to(dtype)
+        B, h, S, T, D = q.shape
+        out = F.scaled_dot_product_attention(
+            q.reshape(B, h, S * T, D), k.reshape(B, h, S * T, D), v.reshape(B, h, S * T, D)
+        ).view(B, h, S, T, D)
+        if not vo.stream.is_identity:
+            out = vo.apply(out.to(work), "second", with_camera).to(dtype)
+        return out
+
+
+def _promote(*dtypes: torch.dtype | None) -> torch.dtype:
+    out = torch.float32
+    for dtype in dtypes:
+        if dtype is not None:
+            out = torch.promote_types(out, dtype)
+    return out
+
+
+def _check_size(size, name: str) -> tuple[int, int]:
+    try:
+        height, width = (int(s) for s in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be (height, width), got {size!r}") from None
+    if height <= 0 or width <= 0 or (height, width) != tuple(size):
+        raise ValueError(f"{name} must be two positive ints (height, width), got {size!r}")
+    return height, width
+
+
+def multiview_attention(
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    *,
+    encoding: str | EncodingSpec | Mapping,
+    viewmats: Tensor | None,
+    intrinsics: Tensor | None,
+    image_size: tuple[int, int] | None,
+    grid_size: tuple[int, int],
+    num_special_tokens: int = 0,
+) -> Tensor:
+    """Scaled dot-product attention over ``S`` frames with a camera-aware positional encoding.
+
+    Args:
+        q, k, v: ``(B, heads, S * T, D)`` with ``T = num_special_tokens + h * w``; frame-major,
+            inside a frame the special tokens first, then the patches row-major.
+        encoding: preset name (:data:`mvdepth.pe.ENCODINGS`), ``{"qk": ..., "vo": ...}`` or spec.
+        viewmats: ``(B, S, 4, 4)`` world-to-camera, OpenCV axes (``None`` for ``rope``/``none``).
+        intrinsics: ``(B, S, 3, 3)`` pixels of an image of size ``image_size = (H, W)``.
+        grid_size: patch grid ``(h, w)``.
+        num_special_tokens: per-frame special tokens; every token of frame ``s`` uses camera ``s``.
+
+    Returns:
+        ``(B, heads, S * T, D)`` in ``q``'s dtype.
+
+    Builds a :class:`PEContext` on every call; a model with many layers should build one context
+    per forward and call :meth:`PEContext.attention`.
+    """
+    if not isinstance(q, Tensor) or q.ndim != 4:
+        raise ValueError("q must be a 4-D tensor (batch, heads, tokens, head_dim)")
+    context = PEContext(
+        encoding,
+        head_dim=q.shape[-1],
+        grid_size=grid_size,
+        viewmats=viewmats,
+        intrinsics=intrinsics,
+        image_size=image_size,
+        num_special_tokens=num_special_tokens,
+        device=q.device,
+        dtype=_promote(torch.float32, q.dtype, None if viewmats is None else viewmats.dtype),
+    )
+    return context.attention(q, k, v)
