@@ -228,6 +228,7 @@ class PEContext:
         self.num_frames: int | None = None
         self.batch_size: int | None = None
 
+        dtype = dtype or _promote(None if viewmats is None else viewmats.dtype)
         cameras = None
         if self.spec.uses_cameras:
             if viewmats is None or intrinsics is None or image_size is None:
@@ -245,10 +246,8 @@ class PEContext:
                     f"got {tuple(intrinsics.shape)}"
                 )
             self.batch_size, self.num_frames = viewmats.shape[:2]
-            dtype = dtype or _promote(viewmats.dtype)
             device = device or viewmats.device
             cameras = _FrameCameras(viewmats.to(dtype), intrinsics.to(dtype), image_size)
-        dtype = dtype or torch.float32
         self.dtype = dtype
         self.device = torch.device(device or "cpu")
 
@@ -265,7 +264,7 @@ class PEContext:
             self.spec.vo, "vo", head_dim, cameras, tables.get(self.spec.vo.layout(head_dim)[1])
         )
 
-    # -- public attention entry points -------------------------------------------------------
+    # -- public entry points -----------------------------------------------------------------
 
     def attention(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
         """Global attention over all frames.
@@ -276,53 +275,87 @@ class PEContext:
         Returns:
             ``(B, heads, S * T, D)`` in ``q``'s dtype.
         """
-        B, h, N, D = self._check_qkv(q, k, v)
-        T = self.tokens_per_frame
-        if N % T:
-            raise ValueError(f"q has {N} tokens, not a multiple of tokens_per_frame = {T}")
-        S = N // T
-        if self.num_frames is not None and (B, S) != (self.batch_size, self.num_frames):
-            raise ValueError(
-                f"q has batch {B} x {S} frames but the cameras are "
-                f"{self.batch_size} x {self.num_frames}"
-            )
-        shape5 = (B, h, S, T, D)
-        out = self._attend(q.view(shape5), k.view(shape5), v.view(shape5), with_camera=True)
-        return out.view(B, h, N, D)
+        return self.decode(F.scaled_dot_product_attention(*self.encode(q, k, v)))
 
     def frame_attention(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
         """Attention inside each frame (VGGT's frame blocks).
 
         Args:
-            q, k, v: ``(B * S, heads, T, D)``, one frame per batch row.
+            q, k, v: ``(B * S, heads, T, D)``, one frame per row, frames of a batch element
+                consecutive.
 
         All tokens of a row share one camera, so camera parts that cancel exactly
-        (:attr:`EncodingSpec.camera_cancels_within_frame`) are skipped; only RoPE remains.
+        (:attr:`EncodingSpec.camera_cancels_within_frame`) are skipped; RoPE remains.
         """
-        BS, h, T, D = self._check_qkv(q, k, v)
-        if T != self.tokens_per_frame:
-            raise ValueError(f"q has {T} tokens per frame, expected {self.tokens_per_frame}")
-        if self.spec.camera_cancels_within_frame or self.num_frames is None:
-            shape5 = (BS, h, 1, T, D)
-            out = self._attend(q.view(shape5), k.view(shape5), v.view(shape5), with_camera=False)
-            return out.view(BS, h, T, D)
-        B, S = self.batch_size, self.num_frames
-        if BS != B * S:
-            raise ValueError(f"q has {BS} rows, expected batch x frames = {B * S}")
+        encoded = self.encode(q, k, v, frame=True)
+        return self.decode(F.scaled_dot_product_attention(*encoded), frame=True)
 
-        def to5(x: Tensor) -> Tensor:
-            return x.view(B, S, h, T, D).transpose(1, 2)
+    def encode(
+        self, q: Tensor, k: Tensor, v: Tensor, *, frame: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Transform ``q, k, v`` for a plain attention kernel (shapes and dtype kept).
 
-        out = self._attend(to5(q), to5(k), to5(v), with_camera=True)
-        return out.transpose(1, 2).reshape(BS, h, T, D)
+        ``frame=False``: global layout ``(B, heads, S * T, D)``; ``frame=True``: per-frame
+        layout ``(B * S, heads, T, D)``. Pair with :meth:`decode` on the kernel's output; use
+        this to call another kernel (masks, flash-attn) with the same encoding.
+        """
+        self._check_qkv(q, k, v)
+        to5, restore, with_camera = self._layout(q, frame)
+        qk, vo = self.qk, self.vo
+        if not qk.stream.is_identity:
+            q = restore(self._apply(qk, to5(q), "first", with_camera))
+            k = restore(self._apply(qk, to5(k), "second", with_camera))
+        if not vo.stream.is_identity:
+            v = restore(self._apply(vo, to5(v), "first", with_camera))
+        return q, k, v
+
+    def decode(self, out: Tensor, *, frame: bool = False) -> Tensor:
+        """Apply the value-output stream's output transform to an attention result."""
+        if self.vo.stream.is_identity:
+            return out
+        to5, restore, with_camera = self._layout(out, frame)
+        return restore(self._apply(self.vo, to5(out), "second", with_camera))
 
     # -- internals ---------------------------------------------------------------------------
 
-    def _check_qkv(self, q: Tensor, k: Tensor, v: Tensor) -> tuple[int, ...]:
-        if q.ndim != 4:
+    def _apply(self, stream: _StreamTransforms, x: Tensor, which: str, with_camera: bool):
+        work = torch.promote_types(x.dtype, self.dtype)
+        return stream.apply(x.to(work), which, with_camera).to(x.dtype)
+
+    def _layout(self, x: Tensor, frame: bool):
+        """Views to and from ``(B, heads, S, T, D)``; whether camera parts must be applied."""
+        if x.ndim != 4:
+            raise ValueError(f"expected (batch, heads, tokens, head_dim), got {tuple(x.shape)}")
+        rows, h, n, D = x.shape
+        T = self.tokens_per_frame
+        if not frame:
+            if n % T:
+                raise ValueError(f"q has {n} tokens, not a multiple of tokens_per_frame = {T}")
+            S = n // T
+            if self.num_frames is not None and (rows, S) != (self.batch_size, self.num_frames):
+                raise ValueError(
+                    f"q has batch {rows} x {S} frames but the cameras are "
+                    f"{self.batch_size} x {self.num_frames}"
+                )
+            return (lambda y: y.view(rows, h, S, T, D)), (lambda y: y.view(rows, h, n, D)), True
+        if n != T:
+            raise ValueError(f"q has {n} tokens per frame, expected tokens_per_frame = {T}")
+        if self.num_frames is not None and rows != self.batch_size * self.num_frames:
             raise ValueError(
-                f"q must be 4-D (batch, heads, tokens, head_dim), got {tuple(q.shape)}"
+                f"q has {rows} rows, expected batch x frames = {self.batch_size * self.num_frames}"
             )
+        if self.spec.camera_cancels_within_frame or self.num_frames is None:
+            return (lambda y: y.view(rows, h, 1, T, D)), (lambda y: y.view(rows, h, T, D)), False
+        B, S = self.batch_size, self.num_frames
+        return (
+            (lambda y: y.view(B, S, h, T, D).transpose(1, 2)),
+            (lambda y: y.transpose(1, 2).reshape(rows, h, T, D)),
+            True,
+        )
+
+    def _check_qkv(self, q: Tensor, k: Tensor, v: Tensor) -> None:
+        if not all(isinstance(x, Tensor) for x in (q, k, v)) or q.ndim != 4:
+            raise ValueError("q, k, v must be 4-D tensors (batch, heads, tokens, head_dim)")
         if k.shape != q.shape or v.shape != q.shape:
             raise ValueError(
                 f"q, k, v must have the same shape, got {tuple(q.shape)}, {tuple(k.shape)}, "
@@ -330,24 +363,10 @@ class PEContext:
             )
         if q.shape[-1] != self.head_dim:
             raise ValueError(f"q has head dim {q.shape[-1]}, context built for {self.head_dim}")
-        return tuple(q.shape)
-
-    def _attend(self, q: Tensor, k: Tensor, v: Tensor, *, with_camera: bool) -> Tensor:
-        dtype = q.dtype
-        work = torch.promote_types(dtype, self.dtype)
-        qk, vo = self.qk, self.vo
-        if not qk.stream.is_identity:
-            q = qk.apply(q.to(work), "first", with_camera).to(dtype)
-            k = qk.apply(k.to(work), "second", with_camera).to(dtype)
-        if not vo.stream.is_identity:
-            v = vo.apply(v.to(work), "first", with_camera).to(dtype)
-        B, h, S, T, D = q.shape
-        out = F.scaled_dot_product_attention(
-            q.reshape(B, h, S * T, D), k.reshape(B, h, S * T, D), v.reshape(B, h, S * T, D)
-        ).view(B, h, S, T, D)
-        if not vo.stream.is_identity:
-            out = vo.apply(out.to(work), "second", with_camera).to(dtype)
-        return out
+        if not q.is_floating_point() or k.dtype != q.dtype or v.dtype != q.dtype:
+            raise ValueError(
+                f"q, k, v must share one floating dtype, got {q.dtype}, {k.dtype}, {v.dtype}"
+            )
 
 
 def _promote(*dtypes: torch.dtype | None) -> torch.dtype:
