@@ -34,7 +34,7 @@ from mvdepth.geometry.camera import (
     rotation_translation,
     validate_cameras,
 )
-from mvdepth.pe.rope import ROPE_BASE, apply_rope, grid_positions, rope_tables
+from mvdepth.pe.rope import ROPE_BASE, add_rotated_, grid_positions, rope_tables
 from mvdepth.pe.spec import CameraTerm, EncodingSpec, StreamSpec, resolve_encoding
 
 
@@ -69,45 +69,48 @@ class _StreamTransforms:
         self.stream = stream
         self.is_vo = role == "vo"
         self.camera_dims, self.rope_dims = stream.layout(head_dim)
-        self.rope = rope
+        if self.rope_dims:  # layout: camera dims [0:c], RoPE dims [c:D]
+            cos, self.sin = rope
+            ones = torch.ones(cos.shape[0], self.camera_dims, dtype=cos.dtype, device=cos.device)
+            self.cos = torch.cat([ones, cos], dim=-1)  # (T, D): camera dims are multiplied by 1
         self.first: _Affine | None = None  # applied to q (qk) or v (vo)
         self.second: _Affine | None = None  # applied to k (qk) or out (vo)
         if stream.camera is not None and cameras is not None:
             self.first, self.second = cameras.affines(stream.camera, role)
 
     def apply(self, x: Tensor, which: str, with_camera: bool) -> Tensor:
-        """Apply the ``first`` or ``second`` transform to ``x (B, h, S, T, D)``."""
-        parts = []
+        """Apply the ``first`` or ``second`` transform to ``x (B, h, S, T, D)``.
+
+        Returns a new contiguous tensor; RoPE and camera parts are written into it in place
+        (one multiply by ``cos`` over all dims, then in-place updates), no concatenation.
+        """
         c, r = self.camera_dims, self.rope_dims
         affine = self.first if which == "first" else self.second
-        if c:
-            cam = x[..., :c]
-            if with_camera and affine is not None:
-                cam = _apply_affine(cam, affine, self.stream.camera)
-            parts.append(cam)
-        if r:
-            cos, sin = self.rope
-            # vo stream's second transform is the output: rotate back by token i's inverse.
-            inverse = which == "second" and self.is_vo
-            parts.append(apply_rope(x[..., c : c + r], cos, sin, inverse=inverse))
-        if c + r < x.shape[-1]:
-            parts.append(x[..., c + r :])
-        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
+        camera = with_camera and affine is not None
+        if not r:  # camera part on all dims
+            return _apply_affine(x, affine, self.stream.camera) if camera else x
+        out = x * self.cos  # 1 on camera and pass-through dims
+        # vo stream's second transform is the output: rotate back by token i's inverse.
+        inverse = which == "second" and self.is_vo
+        add_rotated_(out[..., c : c + r], x[..., c : c + r], self.sin, inverse=inverse)
+        if camera:
+            out[..., :c] = _apply_affine(x[..., :c], affine, self.stream.camera)
+        return out
 
 
 def _apply_affine(x: Tensor, affine: _Affine, camera: CameraTerm) -> Tensor:
-    """Apply a per-frame camera part to ``x (B, h, S, T, c)``."""
+    """Apply a per-frame camera part to ``x (B, h, S, T, c)``; returns a new tensor."""
     B, h, S, T, c = x.shape
     if camera.kind != "tadd":
+        # One (T * c/4, 4) @ (4, 4) product per (batch, head, frame): few large matmuls.
         blocks = x.reshape(B, h, S, T * (c // 4), 4)
         return (blocks @ affine.right[:, :, :, 0]).view(B, h, S, T, c)
+    out = x.clone()  # the trailing (c mod 6) dims pass through, as in the authors' code
     usable = c - c % 6
     blocks = x[..., :usable].unflatten(-1, (usable // 6, 6))
-    rot = blocks[..., :3] @ affine.right
-    trans = blocks[..., 3:] + affine.offset
-    out = torch.cat([rot, trans], dim=-1).flatten(-2)
-    if usable < c:  # the trailing (c mod 6) dims pass through, as in the authors' code
-        out = torch.cat([out, x[..., usable:]], dim=-1)
+    out_blocks = out[..., :usable].unflatten(-1, (usable // 6, 6))
+    out_blocks[..., :3] = blocks[..., :3] @ affine.right
+    out_blocks[..., 3:] += affine.offset
     return out
 
 

@@ -35,10 +35,10 @@ def grid_positions(grid_size: tuple[int, int], num_special_tokens: int = 0, devi
 def rope_tables(
     positions: Tensor, dims: int, *, base: float = ROPE_BASE, dtype=torch.float32
 ) -> tuple[Tensor, Tensor]:
-    """``cos`` and signed ``sin`` tables ``(T, dims)`` for :func:`apply_rope`.
+    """``cos`` ``(T, dims)`` and ``sin`` ``(T, 2, dims/4)`` tables for :func:`apply_rope`.
 
-    The sign of ``rotate_half`` is folded into ``sin`` so that applying the rotation is two
-    multiplies and an add. Angles are computed in float64, then cast to ``dtype``.
+    ``cos`` is laid out like the features (``[y, y, x, x]`` quarters); ``sin`` holds one copy per
+    axis (``[y, x]``). Angles are computed in float64, then cast to ``dtype``.
     """
     if dims % 4:
         raise ValueError(f"2D RoPE needs a multiple of 4 dims, got {dims}")
@@ -46,24 +46,29 @@ def rope_tables(
     inv_freq = base ** (
         -torch.arange(num_freqs, dtype=torch.float64, device=positions.device) / num_freqs
     )
-    pos = positions.to(torch.float64)
-    angles_y = pos[:, :1] * inv_freq
-    angles_x = pos[:, 1:] * inv_freq
-    angles = torch.cat([angles_y, angles_y, angles_x, angles_x], dim=-1)
-    sign = torch.ones(dims, dtype=torch.float64, device=positions.device)
-    sign.view(2, 2, num_freqs)[:, 0] = -1.0
-    return angles.cos().to(dtype), (angles.sin() * sign).to(dtype)
+    angles = positions.to(torch.float64).unsqueeze(-1) * inv_freq  # (T, 2 axes, num_freqs)
+    cos = angles.cos().unsqueeze(-2).expand(-1, 2, 2, num_freqs).reshape(-1, dims)
+    return cos.to(dtype).contiguous(), angles.sin().to(dtype)
 
 
-def _swap_halves(x: Tensor) -> Tensor:
-    """``[y1, y2, x1, x2] -> [y2, y1, x2, x1]`` on the last dim (each piece ``dims/4`` long)."""
-    return x.unflatten(-1, (2, 2, x.shape[-1] // 4)).flip(-2).flatten(-3)
+def add_rotated_(out: Tensor, x: Tensor, sin: Tensor, *, inverse: bool = False) -> Tensor:
+    """In place: ``out += rotate_half(x) * sin`` per axis (``out`` already holds ``x * cos``).
+
+    Per axis quarter pair ``(x1, x2)`` this completes ``x1' = x1 cos - x2 sin`` and
+    ``x2' = x2 cos + x1 sin``; ``inverse=True`` flips the sign of ``sin``. ``out`` may be a
+    strided view; only in-place ops on it are used, so autograd works through it.
+    """
+    halves = x.unflatten(-1, (2, 2, x.shape[-1] // 4))  # (..., T, axis, half, freq)
+    out_halves = out.unflatten(-1, halves.shape[-3:])
+    sign = 1.0 if inverse else -1.0
+    out_halves[..., 0, :].addcmul_(halves[..., 1, :], sin, value=sign)
+    out_halves[..., 1, :].addcmul_(halves[..., 0, :], sin, value=-sign)
+    return out
 
 
 def apply_rope(x: Tensor, cos: Tensor, sin: Tensor, *, inverse: bool = False) -> Tensor:
-    """Rotate ``x (..., T, dims)`` by tables ``(T, dims)`` from :func:`rope_tables`.
+    """Rotate ``x (..., T, dims)`` by the tables of :func:`rope_tables` (``x cos + rot(x) sin``).
 
     ``inverse=True`` applies the inverse (transposed) rotation.
     """
-    swapped = _swap_halves(x)
-    return x * cos - swapped * sin if inverse else x * cos + swapped * sin
+    return add_rotated_(x * cos, x, sin, inverse=inverse)
