@@ -1,0 +1,8 @@
+# Any point of the paper's ablation grid; set the two streams on the command line, e.g.
+#   pe.qk=P+2D pe.vo=KR+2D      (Table 3: vo camera parts KRt, Rt, KR, Kt, K, R, t, each +2D)
+#   pe.qk=2D pe.vo=P            (Tables 1-2: qk, vo in {none, 2D, P, P+2D})
+# Syntax: terms joined by "+": none | 2D | KRt (=P) | Rt | KR | Kt | K | R | t | dual(<parts>)
+# | tadd | tadd(<KR|R>,<Kt|t>). See mvdepth/pe/spec.py.
+name: ""
+qk: P+2D
+vo: P+2D

@@ -1,0 +1,4 @@
+# No positional encoding at all (plain attention).
+name: none
+qk: none
+vo: none

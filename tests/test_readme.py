@@ -1,0 +1,22 @@
+"""The README's commands and example stay true."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).parents[1]
+README = (ROOT / "README.md").read_text()
+
+
+def code_blocks(language: str) -> list[str]:
+    return re.findall(rf"```{language}\n(.*?)```", README, flags=re.S)
+
+
+def test_ci_runs_the_readme_install_and_test_commands():
+    install, test = (block.strip() for block in code_blocks("bash"))
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert install in ci and test in ci
+
+
+def test_readme_python_example_runs():
+    (example,) = code_blocks("python")
+    exec(compile(example, "README.md", "exec"), {})
