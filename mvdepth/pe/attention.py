@@ -121,7 +121,6 @@ class _FrameCameras:
         self.rotation, self.translation = rotation_translation(viewmats)
         self.kn = normalized_intrinsics(intrinsics, image_size)
         self.kn_inv = invert_intrinsics(self.kn)
-        self._cache: dict[tuple, tuple[_Affine, _Affine]] = {}
 
     def linear(self, parts: str) -> tuple[Tensor, Tensor]:
         """``A`` and ``A^-1`` (each ``(B, S, 3, 3)``) of ``X`` built from ``parts``."""
@@ -156,31 +155,25 @@ class _FrameCameras:
 
     def affines(self, camera: CameraTerm, role: str) -> tuple[_Affine, _Affine]:
         """Right-multiplication transforms (first, second) of a camera term for a role."""
-        key = (camera, role)
-        if key in self._cache:
-            return self._cache[key]
         if camera.kind == "tadd":
             a, a_inv = self.linear(camera.parts)
             # Shapes (B, 1, S, 1, 3, 3) and (B, 1, S, 1, 1, 3) against 6-blocks (B, h, S, T, n, 3).
             b = _broadcast(self.offset(camera.translation))[..., None, :]
             a, a_inv = _broadcast(a), _broadcast(a_inv)
             if role == "qk":  # q_rot <- A^T q_rot, k_rot <- A^-1 k_rot, both trans - b
-                result = (_Affine(a, -b), _Affine(a_inv.transpose(-1, -2), -b))
-            else:  # v_rot <- A^-1 v_rot, v_trans - b; out_rot <- A out_rot, out_trans + b
-                result = (_Affine(a_inv.transpose(-1, -2), -b), _Affine(a.transpose(-1, -2), b))
+                return _Affine(a, -b), _Affine(a_inv.transpose(-1, -2), -b)
+            # v_rot <- A^-1 v_rot, v_trans - b; out_rot <- A out_rot, out_trans + b
+            return _Affine(a_inv.transpose(-1, -2), -b), _Affine(a.transpose(-1, -2), b)
+        x, x_inv = self.matrix(camera.parts)
+        if camera.kind == "dual":  # M = X^-T: M^T = X^-1, M^-1 = X^T
+            m, m_inv = x_inv.transpose(-1, -2), x.transpose(-1, -2)
         else:
-            x, x_inv = self.matrix(camera.parts)
-            if camera.kind == "dual":  # M = X^-T: M^T = X^-1, M^-1 = X^T
-                m, m_inv = x_inv.transpose(-1, -2), x.transpose(-1, -2)
-            else:
-                m, m_inv = x, x_inv
-            # Right-multiplication forms: q' = M^T q -> q @ M; k' = M^-1 k -> k @ M^-T;
-            # v' = M^-1 v -> v @ M^-T; out' = M out -> out @ M^T.
-            first = m if role == "qk" else m_inv.transpose(-1, -2)
-            second = m_inv.transpose(-1, -2) if role == "qk" else m.transpose(-1, -2)
-            result = (_Affine(_broadcast(first)), _Affine(_broadcast(second)))
-        self._cache[key] = result
-        return result
+            m, m_inv = x, x_inv
+        # Right-multiplication forms: q' = M^T q -> q @ M; k' = M^-1 k -> k @ M^-T;
+        # v' = M^-1 v -> v @ M^-T; out' = M out -> out @ M^T.
+        first = m if role == "qk" else m_inv.transpose(-1, -2)
+        second = m_inv.transpose(-1, -2) if role == "qk" else m.transpose(-1, -2)
+        return _Affine(_broadcast(first)), _Affine(_broadcast(second))
 
 
 class PEContext:
