@@ -1,0 +1,42 @@
+"""Access to the Hydra configs in ``configs/`` for tools and tests (no Hydra app needed)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+
+
+def _group_file(group: str, name: str) -> Path:
+    path = Path(name)
+    if path.suffix in (".yaml", ".yml") and path.is_file():
+        return path
+    path = CONFIG_DIR / group / f"{name}.yaml"
+    if not path.is_file():
+        options = sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
+        raise FileNotFoundError(
+            f"no {group} config {name!r}; choose from {options} or a .yaml path"
+        )
+    return path
+
+
+def load_config(
+    model: str = "vggt_1b", pe: str = "rope", overrides: Sequence[str] = ()
+) -> DictConfig:
+    """``{"model": configs/model/<model>.yaml, "pe": configs/pe/<pe>.yaml}`` plus dotlist overrides.
+
+    ``model`` and ``pe`` may also be paths to yaml files; overrides look like
+    ``model.aggregator.depth=2`` or ``pe.vo=KR+2D``.
+    """
+    if isinstance(overrides, str):
+        raise TypeError("overrides must be a sequence of 'key=value' strings, not one string")
+    cfg = OmegaConf.create(
+        {
+            "model": OmegaConf.load(_group_file("model", model)),
+            "pe": OmegaConf.load(_group_file("pe", pe)),
+        }
+    )
+    return OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))

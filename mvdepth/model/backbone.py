@@ -1,0 +1,135 @@
+"""Frozen DINOv2 backbone through timm.
+
+Images in ``[0, 1]`` are ImageNet-normalised inside, patchified with patch 14 at any size that is a
+multiple of 14 (the 37 x 37 position embedding of a 518-pixel model is resampled bicubically with
+antialiasing, which reproduces DINOv2's and VGGT's interpolation), and the final-normed patch
+tokens are returned. The backbone is frozen: no parameter takes gradients, it stays in eval mode
+under ``model.train()``, and its forward builds no autograd graph.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import timm
+import torch
+from timm.models.vision_transformer import checkpoint_filter_fn
+from torch import Tensor, nn
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+PATCH_SIZE = 14
+
+DINOV2_MODELS = {
+    "vits14": "vit_small_patch14_dinov2",
+    "vits14_reg4": "vit_small_patch14_reg4_dinov2",
+    "vitb14": "vit_base_patch14_dinov2",
+    "vitb14_reg4": "vit_base_patch14_reg4_dinov2",
+    "vitl14": "vit_large_patch14_dinov2",
+    "vitl14_reg4": "vit_large_patch14_reg4_dinov2",
+    "vitg14": "vit_giant_patch14_dinov2",
+    "vitg14_reg4": "vit_giant_patch14_reg4_dinov2",
+}
+"""Short names -> timm model names (Meta's checkpoints are ``dinov2_<short>_pretrain.pth``)."""
+
+
+def load_state_dict_file(path: str | Path) -> dict[str, Tensor]:
+    """Read a ``.safetensors`` or torch checkpoint into a flat state dict (CPU tensors)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"weights file not found: {path}")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    for key in ("model", "state_dict"):
+        if isinstance(state, dict) and isinstance(state.get(key), dict):
+            state = state[key]
+    if not isinstance(state, dict):
+        raise ValueError(f"{path}: expected a state dict, found {type(state).__name__}")
+    return state
+
+
+class DinoBackbone(nn.Module):
+    """A frozen DINOv2 ViT (timm) returning final-normed patch tokens.
+
+    Args:
+        name: a key of :data:`DINOV2_MODELS` (e.g. ``vitl14_reg4``) or a timm model name.
+        weights: path to a checkpoint (Meta's DINOv2 ``.pth`` or a timm ``.pth``/``.safetensors``),
+            ``"timm"`` for timm's pretrained weights (needs the network or the timm cache), or
+            ``"none"`` for a random backbone (warns).
+        img_size: the image size the position embedding is defined for (518 for DINOv2).
+        overrides: architecture overrides passed to timm (``embed_dim``, ``depth``,
+            ``num_heads``) to build small backbones for tests; only with ``weights="none"`` or a
+            matching file.
+    """
+
+    def __init__(
+        self,
+        name: str = "vitl14_reg4",
+        weights: str | Path = "none",
+        img_size: int = 518,
+        **overrides,
+    ):
+        super().__init__()
+        timm_name = DINOV2_MODELS.get(name, name)
+        if not str(timm_name).startswith("vit_") or "dinov2" not in str(timm_name):
+            raise ValueError(
+                f"backbone name {name!r} is not a DINOv2 model; use one of {sorted(DINOV2_MODELS)}"
+            )
+        pretrained = weights == "timm"
+        try:
+            self.vit = timm.create_model(
+                timm_name,
+                pretrained=pretrained,
+                img_size=img_size,
+                dynamic_img_size=True,
+                num_classes=0,
+                **overrides,
+            )
+        except Exception as error:  # download and cache failures come in many types
+            if not pretrained:
+                raise
+            raise RuntimeError(
+                f"could not get timm's pretrained weights for {timm_name}: {error}. Offline, pass "
+                "a local DINOv2 checkpoint path as the backbone weights instead"
+            ) from error
+        if weights not in ("timm", "none", None):
+            self.load_weights(weights)
+        elif weights in ("none", None):
+            warnings.warn(
+                f"backbone {timm_name} is randomly initialised (weights='none'); pass a DINOv2 "
+                "checkpoint path or 'timm' for real features",
+                stacklevel=2,
+            )
+        self.embed_dim = self.vit.embed_dim
+        self.num_prefix_tokens = self.vit.num_prefix_tokens
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.requires_grad_(False)
+        self.eval()
+
+    def load_weights(self, path: str | Path) -> None:
+        """Load a DINOv2 (Meta or timm naming) checkpoint; every key must match."""
+        state = checkpoint_filter_fn(load_state_dict_file(path), self.vit)
+        try:
+            self.vit.load_state_dict(state, strict=True)
+        except RuntimeError as error:
+            name = self.vit.default_cfg.get("architecture")
+            raise ValueError(f"{path}: does not match backbone {name}: {error}") from None
+
+    def train(self, mode: bool = True) -> DinoBackbone:
+        """Stay in eval mode: the backbone is frozen."""
+        return super().train(False)
+
+    @torch.no_grad()
+    def forward(self, images: Tensor) -> Tensor:
+        """``images (N, 3, H, W)`` in ``[0, 1]``, H and W multiples of 14 -> ``(N, P, C)`` tokens.
+
+        ``P = (H / 14) * (W / 14)`` patch tokens, row-major, after the final LayerNorm.
+        """
+        images = (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
+        tokens = self.vit.forward_features(images)
+        return tokens[:, self.num_prefix_tokens :]

@@ -1,0 +1,67 @@
+"""Build the model from a Hydra/OmegaConf config (``configs/model/*.yaml`` + ``configs/pe``)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+from mvdepth.model.aggregator import Aggregator
+from mvdepth.model.backbone import DinoBackbone, load_state_dict_file
+from mvdepth.model.depth_model import MVDepthModel
+from mvdepth.model.dpt_head import DPTHead
+
+
+def _plain(cfg) -> dict:
+    """OmegaConf node or mapping -> plain dict (lists stay lists)."""
+    try:
+        from omegaconf import DictConfig, OmegaConf
+
+        if isinstance(cfg, DictConfig):
+            return OmegaConf.to_container(cfg, resolve=True)
+    except ImportError:  # pragma: no cover - omegaconf comes with hydra-core
+        pass
+    return dict(cfg)
+
+
+def build_model(cfg: Mapping) -> MVDepthModel:
+    """Build :class:`MVDepthModel` from a config with ``model`` and ``pe`` entries.
+
+    ``cfg.model`` has ``backbone`` (``name``, ``weights``, ``img_size``, optional size
+    overrides), ``aggregator`` (block hyper-parameters, ``pe_blocks``,
+    ``gradient_checkpointing``), ``head`` (``features``, ``out_channels``,
+    ``intermediate_layer_idx``, ``frames_chunk_size``) and optional ``weights``: a file of this
+    model's state dict (e.g. from ``tools/convert_vggt_checkpoint.py``) loaded strictly.
+    ``cfg.pe`` is a preset name or a ``{name, qk, vo}`` mapping.
+    """
+    cfg = _plain(cfg)
+    model_cfg, pe_cfg = _plain(cfg["model"]), cfg["pe"]
+    backbone_cfg = dict(model_cfg["backbone"])
+    backbone = DinoBackbone(
+        name=backbone_cfg.pop("name"),
+        weights=backbone_cfg.pop("weights", "none"),
+        img_size=backbone_cfg.pop("img_size", 518),
+        **backbone_cfg,
+    )
+    agg_cfg = dict(model_cfg["aggregator"])
+    head_cfg = dict(model_cfg["head"])
+    layers = tuple(head_cfg.get("intermediate_layer_idx", (4, 11, 17, 23)))
+    aggregator = Aggregator(backbone, output_layers=layers, **agg_cfg)
+    head = DPTHead(dim_in=2 * aggregator.camera_token.shape[-1], **head_cfg)
+    model = MVDepthModel(
+        aggregator, head, encoding=_plain(pe_cfg) if isinstance(pe_cfg, Mapping) else pe_cfg
+    )
+    weights = model_cfg.get("weights")
+    if weights:
+        load_model_weights(model, weights)
+    return model
+
+
+def load_model_weights(model: MVDepthModel, path: str | Path) -> None:
+    """Load a full mvdepth state dict strictly (clear error on any missing/unexpected key)."""
+    state = load_state_dict_file(path)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise ValueError(
+            f"{path}: does not match the model: {len(missing)} missing keys "
+            f"(e.g. {missing[:3]}), {len(unexpected)} unexpected keys (e.g. {unexpected[:3]})"
+        )

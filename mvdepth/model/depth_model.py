@@ -1,0 +1,93 @@
+"""The multi-view depth model: frozen DINOv2 -> aggregator with a camera-aware PE -> DPT head."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor, nn
+
+from mvdepth.geometry import validate_cameras
+from mvdepth.model.aggregator import Aggregator, grid_size
+from mvdepth.model.dpt_head import DPTHead
+from mvdepth.pe import EncodingSpec, PEContext, resolve_encoding
+
+
+class MVDepthModel(nn.Module):
+    """VGGT's depth path with the positional encoding of the attention swappable.
+
+    Args:
+        aggregator: the trunk (holds the frozen backbone as ``aggregator.patch_embed``).
+        depth_head: DPT head over ``2 * embed_dim`` channels.
+        encoding: PE preset name, ``{"qk", "vo"}`` mapping or spec (see :mod:`mvdepth.pe`).
+    """
+
+    def __init__(
+        self,
+        aggregator: Aggregator,
+        depth_head: DPTHead,
+        encoding: str | Mapping | EncodingSpec = "rope",
+    ):
+        super().__init__()
+        self.aggregator = aggregator
+        self.depth_head = depth_head
+        self.encoding = resolve_encoding(encoding)
+        self.encoding.check_head_dim(aggregator.head_dim)
+        missing = set(depth_head.intermediate_layer_idx) - set(aggregator.output_layers)
+        if missing:
+            raise ValueError(
+                f"depth head needs aggregator layers {sorted(missing)} it does not keep"
+            )
+
+    def forward(
+        self,
+        images: Tensor,
+        extrinsics: Tensor | None = None,
+        intrinsics: Tensor | None = None,
+    ) -> dict[str, Tensor]:
+        """Predict per-view depth.
+
+        Args:
+            images: ``(B, S, 3, H, W)`` RGB in ``[0, 1]``; H, W multiples of 14.
+            extrinsics: ``(B, S, 4, 4)`` world-to-camera, OpenCV axes. Depth comes out in the
+                units of these cameras (normalise the scene first, see
+                :func:`mvdepth.geometry.normalize_scene`). May be omitted for ``rope``/``none``.
+            intrinsics: ``(B, S, 3, 3)`` in pixels of these ``H x W`` images.
+
+        Returns:
+            ``{"depth": (B, S, H, W), "depth_conf": (B, S, H, W)}``; depth is z-depth (> 0),
+            confidence is > 1.
+        """
+        if images.ndim != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be (B, S, 3, H, W), got {tuple(images.shape)}")
+        B, S, _, H, W = images.shape
+        grid = grid_size((H, W))
+        if extrinsics is not None and extrinsics.shape[:2] != (B, S):
+            shape = tuple(extrinsics.shape)
+            raise ValueError(f"extrinsics must be ({B}, {S}, 4, 4) to match images, got {shape}")
+        if extrinsics is not None:
+            validate_cameras(extrinsics, intrinsics)
+        head_dim = self.aggregator.head_dim
+        specials = self.aggregator.patch_start_idx
+        pe = PEContext(
+            self.encoding,
+            head_dim=head_dim,
+            grid_size=grid,
+            viewmats=extrinsics,
+            intrinsics=intrinsics,
+            image_size=(H, W),
+            num_special_tokens=specials,
+            device=images.device,
+            validate=False,  # checked above
+        )
+        plain = PEContext("none", head_dim=head_dim, grid_size=grid, num_special_tokens=specials)
+        layers = self.aggregator(images, pe, plain)
+        # The head runs in float32 even under autocast, as VGGT's.
+        with torch.autocast(device_type=images.device.type, enabled=False):
+            layers = {i: layers[i].float() for i in self.depth_head.intermediate_layer_idx}
+            depth, confidence = self.depth_head(layers, (H, W), specials)
+        return {"depth": depth, "depth_conf": confidence}
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """Everything but the frozen backbone."""
+        return [p for p in self.parameters() if p.requires_grad]
