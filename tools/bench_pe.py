@@ -11,31 +11,19 @@ Every call builds its PEContext (camera matrices, RoPE tables) as a model's forw
 from __future__ import annotations
 
 import argparse
-import platform
 
 import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
 from mvdepth.pe import ENCODINGS, PEContext
-from mvdepth.utils.benchmark import PeakMemory, markdown_table, time_call
-
-
-def cameras(batch: int, frames: int, image_size: tuple[int, int], device, generator):
-    q, _ = torch.linalg.qr(torch.randn(batch * frames, 3, 3, generator=generator))
-    q = q * torch.sign(torch.linalg.det(q))[:, None, None]
-    viewmats = torch.eye(4).repeat(batch * frames, 1, 1)
-    viewmats[:, :3, :3] = q
-    viewmats[:, :3, 3] = torch.randn(batch * frames, 3, generator=generator)
-    height, width = image_size
-    intrinsics = torch.tensor(
-        [[0.9 * width, 0, width / 2], [0, 0.9 * width, height / 2], [0, 0, 1]]
-    )
-    intrinsics = intrinsics.repeat(batch * frames, 1, 1)
-    return (
-        viewmats.view(batch, frames, 4, 4).to(device),
-        intrinsics.view(batch, frames, 3, 3).to(device),
-    )
+from mvdepth.utils.benchmark import (
+    PeakMemory,
+    device_description,
+    random_cameras,
+    report,
+    time_call,
+)
 
 
 def bench_one(method: str, frames: int, args, device, dtype, generator) -> list:
@@ -47,7 +35,7 @@ def bench_one(method: str, frames: int, args, device, dtype, generator) -> list:
         torch.randn(1, args.heads, n, args.head_dim, generator=generator).to(device, dtype)
         for _ in range(3)
     )
-    viewmats, intrinsics = cameras(1, frames, image_size, device, generator)
+    viewmats, intrinsics = (x.to(device) for x in random_cameras(1, frames, image_size, generator))
 
     def context() -> PEContext:
         return PEContext(
@@ -124,21 +112,12 @@ def main() -> None:
         "method", "S", "tokens", "time (s)", "x rope", "x sdpa", "encode+decode (ms)",
         "peak extra (MiB)",
     ]  # fmt: skip
-    chip = (
-        torch.cuda.get_device_name(device)
-        if device.type == "cuda"
-        else platform.processor() or platform.machine()
-    )
     title = (
         f"multiview_attention, {args.heads} heads, D={args.head_dim}, "
-        f"T={args.special}+{args.grid[0]}x{args.grid[1]}, {args.dtype} on {device.type} ({chip}, "
-        f"{torch.get_num_threads()} threads), median of {args.repeats}, torch {torch.__version__}"
+        f"T={args.special}+{args.grid[0]}x{args.grid[1]}, {args.dtype} on "
+        f"{device_description(device)}, median of {args.repeats}"
     )
-    text = f"{title}\n\n{markdown_table(headers, table)}\n"
-    print(text)
-    if args.output:
-        with open(args.output, "w") as f:
-            f.write(text)
+    report(title, headers, table, args.output)
 
 
 if __name__ == "__main__":

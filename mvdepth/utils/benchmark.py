@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import platform
 import statistics
 import threading
 import time
@@ -76,3 +77,41 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> 
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def device_description(device: torch.device) -> str:
+    """E.g. ``cpu (x86_64, 2 threads)`` or ``cuda (NVIDIA H100 80GB HBM3)``."""
+    if device.type == "cuda":
+        return f"cuda ({torch.cuda.get_device_name(device)})"
+    chip = platform.processor() or platform.machine()
+    return f"cpu ({chip}, {torch.get_num_threads()} threads)"
+
+
+def report(
+    title: str, headers: Sequence[str], rows: Sequence[Sequence[object]], output=None
+) -> str:
+    """Print ``title`` and a markdown table; also write them to ``output`` if given."""
+    text = f"{title}, torch {torch.__version__}\n\n{markdown_table(headers, rows)}\n"
+    print(text)
+    if output:
+        with open(output, "w") as f:
+            f.write(text)
+    return text
+
+
+def random_cameras(
+    batch: int, frames: int, image_size: tuple[int, int], generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random rigid world-to-camera ``(B, S, 4, 4)`` and plausible pixel intrinsics."""
+    n = batch * frames
+    q, _ = torch.linalg.qr(torch.randn(n, 3, 3, generator=generator))
+    q = q * torch.sign(torch.linalg.det(q))[:, None, None]
+    extrinsics = torch.eye(4).repeat(n, 1, 1)
+    extrinsics[:, :3, :3] = q
+    extrinsics[:, :3, 3] = torch.randn(n, 3, generator=generator)
+    height, width = image_size
+    focal = 0.9 * width
+    intrinsics = torch.tensor([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+    return extrinsics.view(batch, frames, 4, 4), intrinsics.repeat(n, 1, 1).view(
+        batch, frames, 3, 3
+    )

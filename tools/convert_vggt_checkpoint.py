@@ -1,0 +1,44 @@
+"""Convert an official VGGT checkpoint (``model.pt``) into an mvdepth safetensors file.
+
+    python tools/convert_vggt_checkpoint.py model.pt vggt_1b_depth.safetensors [--model vggt_1b]
+
+Keeps the aggregator (DINOv2 included) and the depth head, drops the camera/point/track heads,
+prints what it mapped and dropped, and writes atomically (a crash never leaves a partial file).
+Load the result with ``model.weights=<OUT>`` in the model config; it is also the natural
+initialisation for fine-tuning with a camera-aware PE (the PE adds no parameters).
+"""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+
+import torch
+
+from mvdepth.config import load_config
+from mvdepth.model import build_model
+from mvdepth.model.backbone import load_state_dict_file
+from mvdepth.model.convert import convert_vggt_state_dict
+from mvdepth.utils.io import save_safetensors_atomic
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
+    parser.add_argument("input", help="VGGT checkpoint (.pt/.pth or .safetensors)")
+    parser.add_argument("output", help="output .safetensors")
+    parser.add_argument("--model", default="vggt_1b", help="configs/model/<name>.yaml or a path")
+    args = parser.parse_args()
+    cfg = load_config(args.model, "rope", ["model.backbone.weights=none", "model.weights=null"])
+    with warnings.catch_warnings(), torch.device("meta"):
+        warnings.simplefilter("ignore")
+        model = build_model(cfg)
+    state, report = convert_vggt_state_dict(load_state_dict_file(args.input), model)
+    print(report)
+    save_safetensors_atomic(state, args.output)
+    print(f"wrote {len(state)} tensors to {args.output}")
+
+
+if __name__ == "__main__":
+    main()
