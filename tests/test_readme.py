@@ -1,6 +1,7 @@
 """The README's commands and example stay true."""
 
 import re
+import warnings
 from pathlib import Path
 
 ROOT = Path(__file__).parents[1]
@@ -17,6 +18,10 @@ def test_ci_runs_the_readme_install_and_test_commands():
     assert install in ci and test in ci
 
 
-def test_readme_python_example_runs():
-    (example,) = code_blocks("python")
-    exec(compile(example, "README.md", "exec"), {})
+def test_readme_python_examples_run():
+    examples = code_blocks("python")
+    assert len(examples) == 2
+    for example in examples:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            exec(compile(example, "README.md", "exec"), {})
