@@ -1,0 +1,234 @@
+"""A procedural MegaSynth-like dataset that needs no files.
+
+Each index is one scene, built from ``(seed, index)`` alone: a textured room with random boxes,
+spheres, cylinders and tori inside. Colours are a function of the 3D hit point (per-object base
+colour, world-space stripes, Lambert shading under a fixed light), so views are consistent across
+cameras. Depth is exact planar z-depth from ray casting (open3d's ``RaycastingScene``).
+
+Camera trajectories control how rotation and translation change together:
+
+- ``orbit``: around the scene centre, looking at it (both change);
+- ``pan``: one centre, the view direction turns (rotation only);
+- ``dolly`` / ``truck``: one orientation, the centre moves along / across the view (translation
+  only);
+- ``random``: independent random cameras looking near the centre;
+- ``mixed``: one of the above per scene.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+import torch
+from torch.utils.data import Dataset
+
+from mvdepth.geometry import normalize_scene
+
+Trajectory = Literal["orbit", "pan", "dolly", "truck", "random", "mixed"]
+TRAJECTORIES = ("orbit", "pan", "dolly", "truck", "random")
+_UP = np.array([0.0, 0.0, 1.0])
+_LIGHT = np.array([0.4, -0.3, 0.85]) / np.linalg.norm([0.4, -0.3, 0.85])
+_ROOM = 6.0  # half size of the room: every ray hits something
+
+
+def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """World-to-camera ``(4, 4)`` (OpenCV axes) of a camera at ``center`` looking at ``target``."""
+    forward = target - center
+    forward = forward / np.linalg.norm(forward)
+    right = np.cross(forward, _UP)
+    if np.linalg.norm(right) < 1e-6:  # looking straight up or down
+        right = np.cross(forward, np.array([1.0, 0.0, 0.0]))
+    right = right / np.linalg.norm(right)
+    down = np.cross(forward, right)
+    rotation = np.stack([right, down, forward])
+    extrinsics = np.eye(4)
+    extrinsics[:3, :3] = rotation
+    extrinsics[:3, 3] = -rotation @ center
+    return extrinsics
+
+
+def trajectory_cameras(mode: str, num_views: int, rng: np.random.Generator) -> np.ndarray:
+    """``(num_views, 4, 4)`` world-to-camera matrices for a trajectory ``mode``."""
+    radius = rng.uniform(3.0, 4.5)
+    height = rng.uniform(-0.5, 1.5)
+    azimuth = rng.uniform(0, 2 * np.pi)
+    start = np.array([radius * np.cos(azimuth), radius * np.sin(azimuth), height])
+    target = rng.normal(0, 0.3, 3)
+    k = np.arange(num_views)
+    if mode == "orbit":
+        angles = azimuth + k * rng.uniform(0.15, 0.45) * rng.choice([-1, 1])
+        return np.stack(
+            [
+                look_at(np.array([radius * np.cos(a), radius * np.sin(a), height]), target)
+                for a in angles
+            ]
+        )
+    if mode == "pan":
+        base = target - start
+        yaws = k * rng.uniform(0.08, 0.2) * rng.choice([-1, 1])
+        cameras = []
+        for yaw in yaws:
+            c, s = np.cos(yaw), np.sin(yaw)
+            turned = np.array([c * base[0] - s * base[1], s * base[0] + c * base[1], base[2]])
+            cameras.append(look_at(start, start + turned))
+        return np.stack(cameras)
+    if mode in ("dolly", "truck"):
+        first = look_at(start, target)
+        axis = first[2, :3] if mode == "dolly" else first[0, :3]  # camera z or x in world
+        step = rng.uniform(0.15, 0.35) * rng.choice([-1, 1])
+        cameras = np.repeat(first[None], num_views, axis=0)
+        for i in k:
+            center = start + i * step * axis
+            cameras[i, :3, 3] = -first[:3, :3] @ center
+        return cameras
+    if mode == "random":
+        cameras = []
+        for _ in k:
+            direction = rng.normal(size=3)
+            direction[2] = abs(direction[2]) * 0.5
+            center = direction / np.linalg.norm(direction) * rng.uniform(2.5, 4.5)
+            cameras.append(look_at(center, rng.normal(0, 0.5, 3)))
+        return np.stack(cameras)
+    raise ValueError(f"unknown trajectory {mode!r}; choose from {TRAJECTORIES + ('mixed',)}")
+
+
+def _random_mesh(rng: np.random.Generator) -> o3d.geometry.TriangleMesh:
+    kind = rng.integers(4)
+    if kind == 0:
+        size = rng.uniform(0.3, 1.2, 3)
+        mesh = o3d.geometry.TriangleMesh.create_box(*size)
+        mesh.translate(-size / 2)
+    elif kind == 1:
+        mesh = o3d.geometry.TriangleMesh.create_sphere(rng.uniform(0.2, 0.7), resolution=16)
+    elif kind == 2:
+        mesh = o3d.geometry.TriangleMesh.create_cylinder(
+            rng.uniform(0.15, 0.5), rng.uniform(0.4, 1.5)
+        )
+    else:
+        mesh = o3d.geometry.TriangleMesh.create_torus(rng.uniform(0.3, 0.6), rng.uniform(0.08, 0.2))
+    q = rng.normal(size=4)
+    mesh.rotate(o3d.geometry.get_rotation_matrix_from_quaternion(q / np.linalg.norm(q)))
+    position = rng.uniform(-2.0, 2.0, 3)
+    position[2] = rng.uniform(-0.5, 1.5)
+    mesh.translate(position)
+    return mesh
+
+
+class SyntheticScene:
+    """One random scene: geometry for ray casting plus per-object texture parameters."""
+
+    def __init__(self, rng: np.random.Generator, num_primitives: tuple[int, int] = (6, 14)):
+        self.raycaster = o3d.t.geometry.RaycastingScene()
+        room = o3d.geometry.TriangleMesh.create_box(2 * _ROOM, 2 * _ROOM, 2 * _ROOM)
+        room.translate(np.array([-_ROOM, -_ROOM, -2.0]))
+        meshes = [room] + [_random_mesh(rng) for _ in range(rng.integers(*num_primitives))]
+        for mesh in meshes:
+            self.raycaster.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+        n = len(meshes)
+        self.base = rng.uniform(0.15, 0.95, (n, 3))
+        self.frequency = rng.normal(0, 1, (n, 2, 3)) * rng.uniform(1.5, 6.0, (n, 2, 1))
+        self.phase = rng.uniform(0, 2 * np.pi, (n, 2))
+        self.stripe = rng.uniform(0.5, 1.0, (n, 3))  # second colour of the stripes
+
+    def render(
+        self, extrinsics: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Image ``(H, W, 3)`` float32 in ``[0, 1]`` and z-depth ``(H, W)`` float32 (0 = miss)."""
+        height, width = size
+        v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+        pixels = np.stack([u, v, np.ones_like(u)], axis=-1)  # pixel centres at integers
+        rotation, translation = extrinsics[:3, :3], extrinsics[:3, 3]
+        directions = pixels @ np.linalg.inv(intrinsics).T @ rotation  # camera z = 1: t is depth
+        center = -rotation.T @ translation
+        rays = np.concatenate([np.broadcast_to(center, directions.shape), directions], axis=-1)
+        hits = self.raycaster.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+        depth = hits["t_hit"].numpy()
+        hit = np.isfinite(depth)
+        geometry = np.where(hit, hits["geometry_ids"].numpy(), 0).astype(np.int64)
+        normals = hits["primitive_normals"].numpy()
+        points = center + directions * np.where(hit, depth, 0)[..., None]
+        waves = np.einsum("hwc,hwkc->hwk", points, self.frequency[geometry]) + self.phase[geometry]
+        mix = (0.5 + 0.5 * np.sin(waves[..., 0]) * np.sin(waves[..., 1]))[..., None]
+        color = self.base[geometry] * (1 - mix) + self.stripe[geometry] * self.base[geometry] * mix
+        shade = 0.45 + 0.55 * np.abs(normals @ _LIGHT)[..., None]
+        image = np.where(hit[..., None], color * shade, 0.0).astype(np.float32)
+        return image, np.where(hit, depth, 0.0).astype(np.float32)
+
+
+class SyntheticDataset(Dataset):
+    """Procedural multi-view scenes; item ``i`` is the same for a given ``seed`` and options.
+
+    Items follow :func:`mvdepth.data.build_dataset`'s format: ``images (S, 3, H, W)``,
+    ``depths``, ``valid``, ``intrinsics``, ``extrinsics`` (normalised: frame 0 identity, mean
+    distance of the other centres 1), ``scale``, ``scene``, ``frames``.
+
+    Args:
+        num_views: views per sample.
+        image_size: ``(H, W)``.
+        seed: base seed.
+        trajectory: a mode of :data:`TRAJECTORIES` or ``mixed``.
+        length: number of items (the scene space itself is unbounded).
+        num_primitives: ``[low, high)`` objects per scene.
+        fov_degrees: range of the horizontal field of view.
+    """
+
+    def __init__(
+        self,
+        num_views: int,
+        image_size: tuple[int, int],
+        seed: int = 0,
+        trajectory: Trajectory = "mixed",
+        length: int = 100_000,
+        num_primitives: tuple[int, int] = (6, 14),
+        fov_degrees: tuple[float, float] = (45.0, 75.0),
+    ):
+        if trajectory not in TRAJECTORIES + ("mixed",):
+            raise ValueError(
+                f"trajectory must be one of {TRAJECTORIES + ('mixed',)}, got {trajectory!r}"
+            )
+        if num_views < 1:
+            raise ValueError(f"num_views must be >= 1, got {num_views}")
+        self.num_views = num_views
+        self.image_size = tuple(image_size)
+        self.seed = seed
+        self.trajectory = trajectory
+        self.length = length
+        self.num_primitives = tuple(num_primitives)
+        self.fov_degrees = tuple(fov_degrees)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < self.length:
+            raise IndexError(f"index {index} out of range for {self.length} items")
+        rng = np.random.default_rng([self.seed, index])
+        mode = self.trajectory if self.trajectory != "mixed" else TRAJECTORIES[rng.integers(5)]
+        scene = SyntheticScene(rng, self.num_primitives)
+        height, width = self.image_size
+        focal = 0.5 * width / np.tan(np.deg2rad(rng.uniform(*self.fov_degrees)) / 2)
+        intrinsics = np.array(
+            [[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]]
+        )
+        extrinsics = trajectory_cameras(mode, self.num_views, rng)
+        images, depths = zip(
+            *(scene.render(e, intrinsics, self.image_size) for e in extrinsics), strict=True
+        )
+        depth = torch.from_numpy(np.stack(depths))
+        normalized = normalize_scene(
+            torch.from_numpy(extrinsics),
+            depth.double(),
+            intrinsics=torch.from_numpy(intrinsics).expand(self.num_views, 3, 3),
+        )
+        return {
+            "images": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous(),
+            "depths": normalized.depth.float(),
+            "valid": depth > 0,
+            "intrinsics": torch.from_numpy(intrinsics).float().expand(self.num_views, 3, 3).clone(),
+            "extrinsics": normalized.extrinsics.float(),
+            "scale": float(normalized.scale),
+            "scene": f"synthetic-{self.seed}-{index}-{mode}",
+            "frames": [f"{i:03d}" for i in range(self.num_views)],
+        }

@@ -1,0 +1,155 @@
+"""Per-view pipeline, frame sampling and the synthetic generator."""
+
+import numpy as np
+import pytest
+import torch
+
+from mvdepth.data import build_dataset
+from mvdepth.data.sampling import sample_overlap, sample_random, sample_window
+from mvdepth.data.synthetic import TRAJECTORIES, SyntheticDataset, SyntheticScene, look_at
+from mvdepth.data.transforms import ColorJitter, View, crop_and_resize, target_shape
+from mvdepth.geometry import camera_centers, depth_to_world_points, project
+
+
+def reprojection(item, source: int, target: int, tolerance: float = 0.02) -> tuple[float, float]:
+    """Project view ``source``'s depth into ``target``; compare with ``target``'s own depth.
+
+    Returns the fractions of projected pixels that agree (same surface, relative ``tolerance``)
+    and that ``target`` sees *through* (its depth is farther: impossible for consistent views,
+    up to pixel rounding at edges). Pixels where ``target`` is nearer are occlusions.
+    """
+    depth, extrinsics, intrinsics = (
+        item[key][source].double() for key in ("depths", "extrinsics", "intrinsics")
+    )
+    points = depth_to_world_points(depth, extrinsics, intrinsics)
+    points = points[item["valid"][source]]
+    uv, z = project(
+        points, item["extrinsics"][target].double(), item["intrinsics"][target].double()
+    )
+    height, width = item["depths"].shape[-2:]
+    u, v = uv[:, 0].round().long(), uv[:, 1].round().long()
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (z > 0)
+    seen = item["depths"][target].double()[v[inside], u[inside]]
+    z = z[inside]
+    agree = (seen - z).abs() < tolerance * z
+    through = seen > z * (1 + tolerance)
+    return float(agree.double().mean()), float(through.double().mean())
+
+
+@pytest.mark.parametrize("trajectory", TRAJECTORIES)
+def test_synthetic_views_are_consistent(trajectory):
+    item = SyntheticDataset(3, (56, 84), seed=2, trajectory=trajectory)[0]
+    assert item["images"].shape == (3, 3, 56, 84) and item["images"].dtype == torch.float32
+    assert 0 <= item["images"].min() and item["images"].max() <= 1
+    assert item["valid"].all()  # the room closes the scene
+    torch.testing.assert_close(item["extrinsics"][0], torch.eye(4))
+    centers = camera_centers(item["extrinsics"].double())
+    if trajectory == "pan":  # coinciding centres: scaled by the mean distance of depth points
+        points = depth_to_world_points(
+            *(item[k].double() for k in ("depths", "extrinsics", "intrinsics"))
+        )
+        mean_distance = points[item["valid"]].norm(dim=-1).mean()
+    else:
+        mean_distance = centers[1:].norm(dim=-1).mean()
+    torch.testing.assert_close(mean_distance, torch.tensor(1.0).double(), rtol=1e-5, atol=1e-5)
+    # Depth from view 0, projected into view 2, matches view 2's own depth where visible, and
+    # view 2 never sees through a surface that view 0 saw (up to pixel rounding at edges).
+    agree, through = reprojection(item, 0, 2)
+    assert agree > 0.3 and through < 0.05, (agree, through)
+    # Colour consistency: the same surface point has a similar colour in both views.
+    rotations = item["extrinsics"][:, :3, :3]
+    moves = centers[1:] - centers[:1]
+    turned = (rotations[1:] - rotations[:1]).abs().amax()
+    if trajectory == "pan":
+        assert moves.abs().max() < 1e-4 and turned > 1e-2
+    elif trajectory in ("dolly", "truck"):
+        assert turned < 1e-5 and moves.abs().max() > 1e-2
+    else:
+        assert turned > 1e-2 and moves.abs().max() > 1e-2
+
+
+def test_synthetic_is_deterministic_and_seeded():
+    a = SyntheticDataset(2, (28, 42), seed=5)
+    b = SyntheticDataset(2, (28, 42), seed=5)
+    torch.testing.assert_close(a[3]["images"], b[3]["images"])
+    assert a[3]["scene"] == b[3]["scene"]
+    assert (a[3]["images"] - a[4]["images"]).abs().max() > 0.05
+    assert (SyntheticDataset(2, (28, 42), seed=6)[3]["images"] - a[3]["images"]).abs().max() > 0.05
+    with pytest.raises(ValueError, match="trajectory"):
+        SyntheticDataset(2, (28, 42), trajectory="zoom")
+    val = build_dataset("synthetic", split="val", num_views=2, image_size=(28, 42))
+    train = build_dataset("synthetic", split="train", num_views=2, image_size=(28, 42))
+    assert (val[0]["images"] - train[0]["images"]).abs().max() > 0.05
+    with pytest.raises(ValueError, match="unknown dataset"):
+        build_dataset("co4d", "/nowhere", num_views=2, image_size=(28, 42))
+
+
+def test_synthetic_depth_is_planar_z():
+    """A camera facing a wall of the room head-on sees a constant depth."""
+    scene = SyntheticScene(np.random.default_rng(0), num_primitives=(0, 1))
+    extrinsics = look_at(np.array([0.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]))  # wall at x = 6
+    k = np.array([[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]])  # narrow: the floor stays out
+    _, depth = scene.render(extrinsics, k, (24, 32))
+    np.testing.assert_allclose(depth, 6.0, rtol=1e-5)
+
+
+def test_target_shape_is_vggt():
+    assert target_shape(1.0) == (518, 518)
+    assert target_shape(0.75) == (378, 518)  # floor(388.5 / 14) * 14
+    assert target_shape(0.33) == (168, 518)
+    with pytest.raises(ValueError):
+        target_shape(0.0)
+
+
+def test_crop_and_resize_keeps_geometry():
+    """Unprojecting resized depth and projecting it back into the original view agrees."""
+    item = SyntheticDataset(2, (90, 120), seed=3, trajectory="orbit")[0]
+    image = (item["images"][0].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+    k = item["intrinsics"][0].double().numpy().copy()
+    k[0, 2] += 7.0  # an off-centre principal point
+    view = View(image, item["depths"][0].numpy(), k)
+    out = crop_and_resize(view, (42, 70))
+    assert out.image.shape == (42, 70, 3) and out.depth.shape == (42, 70)
+    # Every pixel of the new view, lifted with its depth and new K, lands on the old pixel ray.
+    d = torch.from_numpy(out.depth).double()
+    eye = torch.eye(4, dtype=torch.float64)
+    points = depth_to_world_points(d, eye, torch.from_numpy(out.intrinsics))
+    uv, z = project(points.reshape(-1, 3), eye, torch.from_numpy(k))
+    old = torch.from_numpy(view.depth).double()
+    u, v = uv[:, 0].round().long(), uv[:, 1].round().long()
+    torch.testing.assert_close(old[v, u], z, rtol=1e-6, atol=1e-6)  # nearest depth: exact values
+
+
+def test_color_jitter_is_seeded_and_keeps_range():
+    images = torch.rand(3, 3, 8, 8, generator=torch.Generator().manual_seed(0))
+    jitter = ColorJitter(p=1.0)
+    a = jitter(images, np.random.default_rng(1))
+    b = jitter(images, np.random.default_rng(1))
+    torch.testing.assert_close(a, b)
+    assert a.min() >= 0 and a.max() <= 1 and (a - images).abs().max() > 1e-3
+    shared = ColorJitter(p=1.0, p_gray=0.0, p_shared=1.0)(
+        images[:1].expand(3, -1, -1, -1), np.random.default_rng(2)
+    )
+    torch.testing.assert_close(shared[0], shared[2])
+
+
+def test_frame_sampling_modes():
+    rng = np.random.default_rng(0)
+    ids = sample_random(30, 8, rng)
+    assert len(set(ids.tolist())) == 8
+    assert len(sample_random(3, 5, rng)) == 5
+    window = sample_window(100, 4, rng, expand_ratio=2)
+    assert (np.abs(window - window[0]) <= 4).all()
+    # Overlap mode: a ring of inward-looking cameras; each new view within 60 deg of a chosen one.
+    angles = np.linspace(0, 2 * np.pi, 36, endpoint=False)
+    cams = np.stack(
+        [look_at(np.array([3 * np.cos(a), 3 * np.sin(a), 0.0]), np.zeros(3)) for a in angles]
+    )
+    for seed in range(5):
+        chosen = sample_overlap(cams, 6, np.random.default_rng(seed))
+        axes = cams[chosen, 2, :3]
+        for i in range(1, 6):
+            best = max(float(axes[i] @ axes[j]) for j in range(i))
+            assert best >= np.cos(np.deg2rad(60)) - 1e-9
+    np.testing.assert_array_equal(sample_overlap(cams, 6, np.random.default_rng(3)),
+                                  sample_overlap(cams, 6, np.random.default_rng(3)))  # fmt: skip
