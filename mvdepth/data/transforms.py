@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mvdepth.geometry import crop_intrinsics, resize_intrinsics
 from mvdepth.model.backbone import PATCH_SIZE
 
 VGGT_WIDTH = 518
@@ -60,9 +61,7 @@ def crop_around_principal_point(view: View, aspect: float, scale: float = 1.0) -
     left = int(round(cx + 0.5 - crop_w / 2))
     top = int(round(cy + 0.5 - crop_h / 2))
     left, top = min(max(left, 0), width - crop_w), min(max(top, 0), height - crop_h)
-    intrinsics = view.intrinsics.copy()
-    intrinsics[0, 2] -= left
-    intrinsics[1, 2] -= top
+    intrinsics = crop_intrinsics(torch.from_numpy(view.intrinsics), left, top).numpy()
     return View(
         view.image[top : top + crop_h, left : left + crop_w],
         view.depth[top : top + crop_h, left : left + crop_w],
@@ -79,13 +78,8 @@ def resize(view: View, size: tuple[int, int]) -> View:
         view.image, (new_w, new_h), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_CUBIC
     )
     depth = cv2.resize(view.depth, (new_w, new_h), interpolation=cv2.INTER_NEAREST_EXACT)
-    sx, sy = new_w / width, new_h / height
-    intrinsics = view.intrinsics.copy()
-    intrinsics[0, 0] *= sx
-    intrinsics[1, 1] *= sy
-    intrinsics[0, 2] = (intrinsics[0, 2] + 0.5) * sx - 0.5
-    intrinsics[1, 2] = (intrinsics[1, 2] + 0.5) * sy - 0.5
-    return View(image, depth, intrinsics)
+    intrinsics = resize_intrinsics(torch.from_numpy(view.intrinsics), (height, width), size)
+    return View(image, depth, intrinsics.numpy())
 
 
 def crop_and_resize(view: View, size: tuple[int, int], scale: float = 1.0) -> View:
