@@ -148,26 +148,32 @@ class DPTHead(nn.Module):
         """
         frames = next(iter(layers.values())).shape[1]
         chunk = self.frames_chunk_size or frames
+        embeddings: dict[tuple[int, int, int], Tensor] = {}  # built once, shared by all chunks
         depths, confs = [], []
         for start in range(0, frames, chunk):
             window = {i: x[:, start : start + chunk] for i, x in layers.items()}
-            depth, conf = self._decode(window, image_size, patch_start)
+            depth, conf = self._decode(window, image_size, patch_start, embeddings)
             depths.append(depth)
             confs.append(conf)
         return torch.cat(depths, dim=1), torch.cat(confs, dim=1)
 
-    def _decode(self, layers: dict[int, Tensor], image_size: tuple[int, int], patch_start: int):
+    def _decode(self, layers, image_size, patch_start, embeddings: dict) -> tuple[Tensor, Tensor]:
         height, width = image_size
         grid_h, grid_w = height // self.patch_size, width // self.patch_size
         B, S = next(iter(layers.values())).shape[:2]
         aspect = width / height
+
+        def with_uv(x: Tensor) -> Tensor:  # x + 0.1 * uv embedding of x's size, cached
+            key = (x.shape[-2], x.shape[-1], x.shape[1])
+            if key not in embeddings:
+                embeddings[key] = 0.1 * uv_embedding(key[0], key[1], key[2], aspect, x)
+            return x + embeddings[key]
+
         levels = []
         for level, index in enumerate(self.intermediate_layer_idx):
             x = self.norm(layers[index][:, :, patch_start:].reshape(B * S, grid_h * grid_w, -1))
             x = x.transpose(1, 2).reshape(B * S, -1, grid_h, grid_w)
-            x = self.projects[level](x)
-            x = x + 0.1 * uv_embedding(grid_h, grid_w, x.shape[1], aspect, x)
-            levels.append(self.resize_layers[level](x))
+            levels.append(self.resize_layers[level](with_uv(self.projects[level](x))))
         s = self.scratch
         l1, l2, l3, l4 = (getattr(s, f"layer{i}_rn")(x) for i, x in enumerate(levels, start=1))
         x = s.refinenet4(l4, size=l3.shape[-2:])
@@ -175,8 +181,7 @@ class DPTHead(nn.Module):
         x = s.refinenet2(x, l2, size=l1.shape[-2:])
         x = s.output_conv1(s.refinenet1(x, l1))
         x = interpolate(x, (grid_h * self.patch_size, grid_w * self.patch_size))
-        x = x + 0.1 * uv_embedding(x.shape[-2], x.shape[-1], x.shape[1], aspect, x)
-        x = s.output_conv2(x)  # (B * S, 2, H, W)
+        x = s.output_conv2(with_uv(x))  # (B * S, 2, H, W)
         depth = x[:, 0].exp().view(B, S, height, width)
         confidence = (1.0 + x[:, 1].exp()).view(B, S, height, width)
         return depth, confidence
