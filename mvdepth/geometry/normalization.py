@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from mvdepth.geometry.camera import camera_centers, depth_to_world_points, invert_extrinsics
+from mvdepth.geometry.camera import camera_centers, invert_extrinsics
 
 RULE_CAMERAS = "camera_centers"
 RULE_DEPTH = "depth_points"
@@ -91,15 +91,39 @@ def normalize_scene(
         mask = (depth[b] > 0) if valid is None else (valid[b] & (depth[b] > 0))
         if not mask.any():
             raise ValueError("camera centres coincide and depth has no valid pixel to fall back on")
-        points = depth_to_world_points(depth[b], relative[b], intrinsics[b])
-        scale[b] = 1.0 / points[mask].norm(dim=-1).mean()
+        scale[b] = 1.0 / _mean_point_distance(depth[b], relative[b], intrinsics[b], mask)
         rules.append(RULE_DEPTH)
 
     normalized = relative.clone()
     normalized[..., :3, 3] = relative[..., :3, 3] * scale[:, None, None]
-    scaled_depth = None if depth is None else depth * scale[:, None, None, None]
+    scaled_depth = None if depth is None else depth * scale.to(depth.dtype)[:, None, None, None]
     if unbatched:
         return NormalizedScene(
             normalized[0], None if scaled_depth is None else scaled_depth[0], scale[0], rules[0]
         )
     return NormalizedScene(normalized, scaled_depth, scale, rules)
+
+
+def _mean_point_distance(
+    depth: Tensor, extrinsics: Tensor, intrinsics: Tensor, mask: Tensor
+) -> Tensor:
+    """Mean distance to the world origin of the valid depth points of ``(S, H, W)`` depth.
+
+    A world point is ``R^T (x_cam - t)``, so its norm is ``|x_cam - t|``: no rotation needed.
+    Element-wise in depth's dtype (zero-skew ``K``, as everywhere in mvdepth): this runs on
+    every sample whose cameras share one centre, on full-size images.
+    """
+    height, width = depth.shape[-2:]
+    dtype = depth.dtype
+    k = intrinsics.to(dtype)
+    t = extrinsics[:, :3, 3].to(dtype)
+    u = torch.arange(width, dtype=dtype, device=depth.device)
+    v = torch.arange(height, dtype=dtype, device=depth.device)
+    x = (u - k[:, 0, 2, None]) / k[:, 0, 0, None]  # (S, W) ray x per column
+    y = (v - k[:, 1, 2, None]) / k[:, 1, 1, None]  # (S, H) ray y per row
+    dx = depth * x[:, None, :] - t[:, 0, None, None]
+    dy = depth * y[:, :, None] - t[:, 1, None, None]
+    dz = depth - t[:, 2, None, None]
+    distance = torch.sqrt(dx * dx + dy * dy + dz * dz)
+    # Masked sum rather than boolean indexing (which compacts, and is 10x slower here).
+    return torch.where(mask, distance, 0).sum(dtype=torch.float64) / mask.sum()
