@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mvdepth.geometry import make_extrinsics
+from mvdepth.geometry import depth_to_world_points, make_extrinsics, project
 
 
 def random_rotations(n: int, generator: torch.Generator, dtype=torch.float64) -> torch.Tensor:
@@ -48,3 +48,28 @@ def random_qkv(shape, *, seed: int = 1, dtype=torch.float64):
 @pytest.fixture
 def generator() -> torch.Generator:
     return torch.Generator().manual_seed(1234)
+
+
+def reprojection(item, source: int, target: int, tolerance: float = 0.02) -> tuple[float, float]:
+    """Project view ``source``'s depth into ``target``; compare with ``target``'s own depth.
+
+    Returns the fractions of projected pixels that agree (same surface, relative ``tolerance``)
+    and that ``target`` sees *through* (its depth is farther: impossible for consistent views,
+    up to pixel rounding at edges). Pixels where ``target`` is nearer are occlusions.
+    """
+    depth, extrinsics, intrinsics = (
+        item[key][source].double() for key in ("depths", "extrinsics", "intrinsics")
+    )
+    points = depth_to_world_points(depth, extrinsics, intrinsics)
+    points = points[item["valid"][source]]
+    uv, z = project(
+        points, item["extrinsics"][target].double(), item["intrinsics"][target].double()
+    )
+    height, width = item["depths"].shape[-2:]
+    u, v = uv[:, 0].round().long(), uv[:, 1].round().long()
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (z > 0)
+    seen = item["depths"][target].double()[v[inside], u[inside]]
+    z = z[inside]
+    agree = (seen - z).abs() < tolerance * z
+    through = seen > z * (1 + tolerance)
+    return float(agree.double().mean()), float(through.double().mean())

@@ -3,37 +3,13 @@
 import numpy as np
 import pytest
 import torch
+from conftest import reprojection
 
 from mvdepth.data import build_dataset
 from mvdepth.data.sampling import sample_overlap, sample_random, sample_window
 from mvdepth.data.synthetic import TRAJECTORIES, SyntheticDataset, SyntheticScene, look_at
 from mvdepth.data.transforms import ColorJitter, View, crop_and_resize, target_shape
 from mvdepth.geometry import camera_centers, depth_to_world_points, project
-
-
-def reprojection(item, source: int, target: int, tolerance: float = 0.02) -> tuple[float, float]:
-    """Project view ``source``'s depth into ``target``; compare with ``target``'s own depth.
-
-    Returns the fractions of projected pixels that agree (same surface, relative ``tolerance``)
-    and that ``target`` sees *through* (its depth is farther: impossible for consistent views,
-    up to pixel rounding at edges). Pixels where ``target`` is nearer are occlusions.
-    """
-    depth, extrinsics, intrinsics = (
-        item[key][source].double() for key in ("depths", "extrinsics", "intrinsics")
-    )
-    points = depth_to_world_points(depth, extrinsics, intrinsics)
-    points = points[item["valid"][source]]
-    uv, z = project(
-        points, item["extrinsics"][target].double(), item["intrinsics"][target].double()
-    )
-    height, width = item["depths"].shape[-2:]
-    u, v = uv[:, 0].round().long(), uv[:, 1].round().long()
-    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (z > 0)
-    seen = item["depths"][target].double()[v[inside], u[inside]]
-    z = z[inside]
-    agree = (seen - z).abs() < tolerance * z
-    through = seen > z * (1 + tolerance)
-    return float(agree.double().mean()), float(through.double().mean())
 
 
 @pytest.mark.parametrize("trajectory", TRAJECTORIES)
@@ -55,8 +31,9 @@ def test_synthetic_views_are_consistent(trajectory):
     # Depth from view 0, projected into view 2, matches view 2's own depth where visible, and
     # view 2 never sees through a surface that view 0 saw (up to pixel rounding at edges).
     agree, through = reprojection(item, 0, 2)
-    assert agree > 0.3 and through < 0.05, (agree, through)
-    # Colour consistency: the same surface point has a similar colour in both views.
+    # Independent random cameras overlap less than the trajectory modes.
+    assert agree > (0.1 if trajectory == "random" else 0.3) and through < 0.05, (agree, through)
+    # Each mode moves what it should: pan turns only, dolly/truck translate only.
     rotations = item["extrinsics"][:, :3, :3]
     moves = centers[1:] - centers[:1]
     turned = (rotations[1:] - rotations[:1]).abs().amax()

@@ -1,10 +1,12 @@
-"""Datasets, the shared per-view pipeline and multi-view frame sampling.
+"""Datasets, the shared per-view pipeline, frame sampling and dynamic batching.
 
 ``build_dataset(name, root, split, *, num_views, image_size, seed=0, **options)`` returns a torch
 ``Dataset`` whose items are dicts with ``images (S, 3, H, W)`` in ``[0, 1]``, ``depths (S, H, W)``
-(0 = invalid), ``valid (S, H, W)``, ``intrinsics (S, 3, 3)`` (pixels), ``extrinsics (S, 4, 4)``
-(world-to-camera, normalised: frame 0 identity, mean distance of the other centres 1), ``scale``
-(the factor applied to the dataset's lengths), ``scene`` and ``frames`` (the dataset's own ids).
+(0 = invalid), ``valid (S, H, W)``, ``intrinsics (S, 3, 3)`` (pixels of the returned images),
+``extrinsics (S, 4, 4)`` (world-to-camera OpenCV, normalised: frame 0 identity, mean distance
+of the other centres 1), ``scale`` (the factor the scene's lengths were divided by), ``scene``
+and ``frames`` (the dataset's own ids) and ``skipped`` (reasons of unusable samples this item
+replaced).
 """
 
 from __future__ import annotations
@@ -13,10 +15,22 @@ from pathlib import Path
 
 from torch.utils.data import Dataset
 
+from mvdepth.data.arkitscenes import ARKitScenesDataset
+from mvdepth.data.base import DataQualityError, MultiViewDataset
+from mvdepth.data.batching import DynamicBatchSampler, MixtureDataset, collate_views
+from mvdepth.data.co3d import CO3DDataset
+from mvdepth.data.index import BadSample, SceneIndex
+from mvdepth.data.megasynth import MegaSynthDataset
 from mvdepth.data.synthetic import SyntheticDataset
+from mvdepth.data.wildrgbd import WildRGBDDataset
 
-DATASETS = ("synthetic",)
-"""Names :func:`build_dataset` knows today; the native loaders join as they land."""
+LOADERS: dict[str, type[MultiViewDataset]] = {
+    "co3d": CO3DDataset,
+    "arkitscenes": ARKitScenesDataset,
+    "wildrgbd": WildRGBDDataset,
+    "megasynth": MegaSynthDataset,
+}
+DATASETS = (*LOADERS, "synthetic")
 
 
 def build_dataset(
@@ -29,11 +43,32 @@ def build_dataset(
     seed: int = 0,
     **options,
 ) -> Dataset:
-    """Build a dataset by name (see the module docstring for the item format)."""
+    """Build a dataset by name (see the module docstring for the item format).
+
+    ``options`` go to the dataset class (e.g. ``sampling``, ``cache_dir``, ``split_file``,
+    ``categories`` for CO3D, ``layout`` for ARKitScenes; see each class).
+    """
     if name == "synthetic":
         # No files: ``root`` is unused; the split only changes the seed so train and val differ.
         split_seed = {"train": 0, "val": 1, "test": 2}.get(split)
         if split_seed is None:
             raise ValueError(f"synthetic split must be train, val or test, got {split!r}")
         return SyntheticDataset(num_views, image_size, seed=seed * 3 + split_seed, **options)
-    raise ValueError(f"unknown dataset {name!r}; available: {', '.join(DATASETS)}")
+    if name not in LOADERS:
+        raise ValueError(f"unknown dataset {name!r}; available: {', '.join(DATASETS)}")
+    return LOADERS[name](
+        root, split, num_views=num_views, image_size=image_size, seed=seed, **options
+    )
+
+
+__all__ = [
+    "DATASETS",
+    "LOADERS",
+    "BadSample",
+    "DataQualityError",
+    "DynamicBatchSampler",
+    "MixtureDataset",
+    "SceneIndex",
+    "build_dataset",
+    "collate_views",
+]

@@ -17,6 +17,7 @@ Camera trajectories control how rotation and translation change together:
 
 from __future__ import annotations
 
+import functools
 from typing import Literal
 
 import numpy as np
@@ -24,12 +25,13 @@ import open3d as o3d
 import torch
 from torch.utils.data import Dataset
 
+from mvdepth.data.transforms import resolve_item_key
 from mvdepth.geometry import normalize_scene
 
 Trajectory = Literal["orbit", "pan", "dolly", "truck", "random", "mixed"]
 TRAJECTORIES = ("orbit", "pan", "dolly", "truck", "random")
 _UP = np.array([0.0, 0.0, 1.0])
-_LIGHT = np.array([0.4, -0.3, 0.85]) / np.linalg.norm([0.4, -0.3, 0.85])
+_LIGHT = (np.array([0.4, -0.3, 0.85]) / np.linalg.norm([0.4, -0.3, 0.85])).astype(np.float32)
 _ROOM = 6.0  # half size of the room: every ray hits something
 
 
@@ -127,34 +129,72 @@ class SyntheticScene:
         for mesh in meshes:
             self.raycaster.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
         n = len(meshes)
-        self.base = rng.uniform(0.15, 0.95, (n, 3))
-        self.frequency = rng.normal(0, 1, (n, 2, 3)) * rng.uniform(1.5, 6.0, (n, 2, 1))
-        self.phase = rng.uniform(0, 2 * np.pi, (n, 2))
-        self.stripe = rng.uniform(0.5, 1.0, (n, 3))  # second colour of the stripes
+        base = rng.uniform(0.15, 0.95, (n, 3))
+        self.base = base.astype(np.float32)
+        self.stripe_delta = (base * rng.uniform(-0.5, 0.0, (n, 3))).astype(np.float32)
+        frequency = rng.normal(0, 1, (3, 2))
+        frequency *= rng.uniform(1.5, 6.0, 2) / np.linalg.norm(frequency, axis=0)
+        self.frequency = frequency.astype(np.float32)  # (3, 2): two world-space waves
+        self.phase = rng.uniform(0, 2 * np.pi, (n, 2)).astype(np.float32)
 
     def render(
-        self, extrinsics: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int]
+        self,
+        extrinsics: np.ndarray,
+        intrinsics: np.ndarray,
+        size: tuple[int, int],
+        threads: int | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Image ``(H, W, 3)`` float32 in ``[0, 1]`` and z-depth ``(H, W)`` float32 (0 = miss)."""
+        """Image ``(H, W, 3)`` float32 in ``[0, 1]`` and z-depth ``(H, W)`` float32 (0 = miss).
+
+        ``threads``: ray-casting threads; default one inside DataLoader workers (which run in
+        parallel already), all cores otherwise.
+        """
         height, width = size
-        v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-        pixels = np.stack([u, v, np.ones_like(u)], axis=-1)  # pixel centres at integers
         rotation, translation = extrinsics[:3, :3], extrinsics[:3, 3]
-        directions = pixels @ np.linalg.inv(intrinsics).T @ rotation  # camera z = 1: t is depth
-        center = -rotation.T @ translation
-        rays = np.concatenate([np.broadcast_to(center, directions.shape), directions], axis=-1)
-        hits = self.raycaster.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+        # Camera-frame rays K^-1 [u, v, 1] (z = 1, so the hit distance is the z-depth) turned
+        # to world: one 3x3 product per pixel, in float32 (open3d casts in float32 anyway).
+        to_world = (np.linalg.inv(intrinsics).T @ rotation).astype(np.float32)
+        center = (-rotation.T @ translation).astype(np.float32)
+        pixels = _pixels(height, width)
+        rays = np.empty((height * width, 6), np.float32)
+        rays[:, :3] = center
+        rays[:, 3:] = pixels @ to_world
+        if threads is None:
+            threads = 1 if torch.utils.data.get_worker_info() is not None else 0
+        hits = self.raycaster.cast_rays(o3d.core.Tensor(rays), nthreads=threads)
         depth = hits["t_hit"].numpy()
+        geometry = hits["geometry_ids"].numpy().astype(np.intp)
         hit = np.isfinite(depth)
-        geometry = np.where(hit, hits["geometry_ids"].numpy(), 0).astype(np.int64)
-        normals = hits["primitive_normals"].numpy()
-        points = center + directions * np.where(hit, depth, 0)[..., None]
-        waves = np.einsum("hwc,hwkc->hwk", points, self.frequency[geometry]) + self.phase[geometry]
-        mix = (0.5 + 0.5 * np.sin(waves[..., 0]) * np.sin(waves[..., 1]))[..., None]
-        color = self.base[geometry] * (1 - mix) + self.stripe[geometry] * self.base[geometry] * mix
-        shade = 0.45 + 0.55 * np.abs(normals @ _LIGHT)[..., None]
-        image = np.where(hit[..., None], color * shade, 0.0).astype(np.float32)
-        return image, np.where(hit, depth, 0.0).astype(np.float32)
+        missed = not hit.all()  # the room is closed: rays miss only for cameras outside it
+        if missed:
+            depth[~hit] = 0.0
+            geometry[~hit] = 0
+        # Stripes: world-space plane waves (the same point has the same colour in every view),
+        # shifted per object. The wave phase at the hit point center + depth * direction is
+        # linear in depth, so the 3D points themselves are never formed.
+        waves = pixels @ (to_world @ self.frequency)
+        waves *= depth[:, None]
+        waves += center @ self.frequency + np.take(self.phase, geometry, axis=0)
+        mix = np.sin(waves)
+        mix = 0.5 + 0.5 * mix[:, 0] * mix[:, 1]
+        # Colour: base + (stripe - base) * mix, Lambert-like shading under a fixed light.
+        color = np.take(self.stripe_delta, geometry, axis=0)
+        color *= mix[:, None]
+        color += np.take(self.base, geometry, axis=0)
+        shade = 0.45 + 0.55 * np.abs(hits["primitive_normals"].numpy() @ _LIGHT)
+        if missed:
+            shade *= hit
+        color *= shade[:, None]
+        return color.reshape(height, width, 3), depth.reshape(height, width)
+
+
+@functools.lru_cache(maxsize=8)
+def _pixels(height: int, width: int) -> np.ndarray:
+    """``(H * W, 3)`` homogeneous pixel centres ``(u, v, 1)`` (integers, row-major)."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+    grid = np.stack([u.ravel(), v.ravel(), np.ones(height * width, np.float32)], axis=1)
+    grid.setflags(write=False)
+    return grid
 
 
 class SyntheticDataset(Dataset):
@@ -172,7 +212,10 @@ class SyntheticDataset(Dataset):
         length: number of items (the scene space itself is unbounded).
         num_primitives: ``[low, high)`` objects per scene.
         fov_degrees: range of the horizontal field of view.
+        raycast_threads: see :meth:`SyntheticScene.render`.
     """
+
+    name = "synthetic"
 
     def __init__(
         self,
@@ -183,6 +226,7 @@ class SyntheticDataset(Dataset):
         length: int = 100_000,
         num_primitives: tuple[int, int] = (6, 14),
         fov_degrees: tuple[float, float] = (45.0, 75.0),
+        raycast_threads: int | None = None,
     ):
         if trajectory not in TRAJECTORIES + ("mixed",):
             raise ValueError(
@@ -197,38 +241,43 @@ class SyntheticDataset(Dataset):
         self.length = length
         self.num_primitives = tuple(num_primitives)
         self.fov_degrees = tuple(fov_degrees)
+        self.raycast_threads = raycast_threads
 
     def __len__(self) -> int:
         return self.length
 
-    def __getitem__(self, index: int) -> dict:
-        if not 0 <= index < self.length:
-            raise IndexError(f"index {index} out of range for {self.length} items")
-        rng = np.random.default_rng([self.seed, index])
+    def __getitem__(self, key) -> dict:
+        """``key``: an index, or ``(index, num_views, aspect, nonce)`` from the batch sampler."""
+        index, num_views, size, rng = resolve_item_key(
+            key, self.seed, self.num_views, self.image_size, self.length
+        )
         mode = self.trajectory if self.trajectory != "mixed" else TRAJECTORIES[rng.integers(5)]
         scene = SyntheticScene(rng, self.num_primitives)
-        height, width = self.image_size
+        height, width = size
         focal = 0.5 * width / np.tan(np.deg2rad(rng.uniform(*self.fov_degrees)) / 2)
         intrinsics = np.array(
             [[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]]
         )
-        extrinsics = trajectory_cameras(mode, self.num_views, rng)
-        images, depths = zip(
-            *(scene.render(e, intrinsics, self.image_size) for e in extrinsics), strict=True
-        )
-        depth = torch.from_numpy(np.stack(depths))
+        extrinsics = trajectory_cameras(mode, num_views, rng)
+        images = np.empty((num_views, 3, *size), np.float32)  # written channel-first once
+        depths = np.empty((num_views, *size), np.float32)
+        for i, e in enumerate(extrinsics):
+            image, depths[i] = scene.render(e, intrinsics, size, self.raycast_threads)
+            images[i] = image.transpose(2, 0, 1)
+        depth = torch.from_numpy(depths)
         normalized = normalize_scene(
             torch.from_numpy(extrinsics),
-            depth.double(),
-            intrinsics=torch.from_numpy(intrinsics).expand(self.num_views, 3, 3),
+            depth,
+            intrinsics=torch.from_numpy(intrinsics).expand(num_views, 3, 3),
         )
         return {
-            "images": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous(),
+            "images": torch.from_numpy(images),
             "depths": normalized.depth.float(),
             "valid": depth > 0,
-            "intrinsics": torch.from_numpy(intrinsics).float().expand(self.num_views, 3, 3).clone(),
+            "intrinsics": torch.from_numpy(intrinsics).float().expand(num_views, 3, 3).clone(),
             "extrinsics": normalized.extrinsics.float(),
-            "scale": float(normalized.scale),
+            "scale": float(1.0 / normalized.scale),  # what the scene was divided by
             "scene": f"synthetic-{self.seed}-{index}-{mode}",
-            "frames": [f"{i:03d}" for i in range(self.num_views)],
+            "frames": [f"{i:03d}" for i in range(num_views)],
+            "skipped": [],
         }

@@ -30,6 +30,28 @@ def target_shape(aspect: float, width: int = VGGT_WIDTH) -> tuple[int, int]:
     return height, width
 
 
+def resolve_item_key(
+    key, seed: int, num_views: int, image_size: tuple[int, int], length: int
+) -> tuple[int, int, tuple[int, int], np.random.Generator]:
+    """What a dataset item key asks for: ``(index, num_views, (H, W), rng)``.
+
+    ``key`` is an index (the dataset's own ``num_views`` and ``image_size``; the generator
+    depends on the index only, so the item is the same every time) or the batch sampler's
+    ``(index, num_views, aspect, nonce)`` (height from the aspect at the same width, the
+    generator from the nonce as well).
+    """
+    if isinstance(key, tuple):
+        index, num_views, aspect, nonce = key
+        size = target_shape(aspect, image_size[1])
+        rng = np.random.default_rng([seed, index, nonce])
+    else:
+        index, size = key, image_size
+        rng = np.random.default_rng([seed, index])
+    if not 0 <= index < length:
+        raise IndexError(f"index {index} out of range for {length} items")
+    return index, num_views, size, rng
+
+
 @dataclass
 class View:
     """One view in numpy: ``image (H, W, 3)`` uint8 RGB, ``depth (H, W)`` float32 (0 = invalid),
