@@ -20,7 +20,7 @@ def test_ci_runs_the_readme_install_and_test_commands():
 
 def test_readme_python_examples_run():
     examples = code_blocks("python")
-    assert len(examples) == 2
+    assert len(examples) == 3
     for example in examples:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -32,3 +32,42 @@ def test_bench_model_smoke():
         if line.startswith("| rope") or line.startswith("| prope")
     ]
     assert len(rows) == 4
+
+
+def test_data_tools_index_splits_and_bench(tmp_path):
+    import json
+
+    from mvdepth.data import build_dataset
+    from mvdepth.data import fixtures as fx
+
+    for i in range(4):
+        fx.write_megasynth(tmp_path / "m", f"{i:08d}-0000-4000-8000-000000000000", count=4, seed=i)
+    (tmp_path / "m" / "split_0" / "broken" / "hanwen").mkdir(parents=True)
+    (tmp_path / "m" / "split_0" / "broken" / "hanwen" / "opencv_cameras.json").write_text("{")
+    cache = str(tmp_path / "cache")
+    text = run("build_index.py", "--dataset", "megasynth", "--root", str(tmp_path / "m"),
+               "--cache-dir", cache)  # fmt: skip
+    assert "megasynth: 4 scenes, 16 frames" in text and "skipped 1 scenes" in text
+    assert "broken" in text and "unreadable JSON" in text
+    text = run("make_splits.py", "--dataset", "megasynth", "--root", str(tmp_path / "m"),
+               "--num-scenes", "2", "--num-views", "3", "--cache-dir", cache,
+               "--out", str(tmp_path / "splits"))  # fmt: skip
+    assert "2 scenes" in text
+    content = json.loads((tmp_path / "splits" / "megasynth" / "val.json").read_text())
+    assert len(content["scenes"]) == 2 and all(len(s["frames"]) == 3 for s in content["scenes"])
+    common = dict(num_views=3, image_size=(28, 28), cache_dir=cache, splits_dir=tmp_path / "splits")
+    val = build_dataset("megasynth", tmp_path / "m", "val", **common)
+    assert [val[i]["frames"] for i in range(2)] == [s["frames"] for s in content["scenes"]]
+    train = build_dataset("megasynth", tmp_path / "m", "train", **common)
+    assert len(train) == 2 and not set(train.index.scenes) & set(val.index.scenes)
+    text = run("bench_data.py", "--datasets", "synthetic", "megasynth", "--items", "1",
+               "--views", "2", "--size", "28", "56")  # fmt: skip
+    assert "| synthetic |" in text and "| megasynth |" in text
+
+
+def test_arkitscenes_official_validation_split_is_shipped():
+    import json
+
+    content = json.loads((ROOT / "datasets" / "arkitscenes" / "val.json").read_text())
+    assert content["source"] == "3dod_train_val_splits.csv"
+    assert len(content["scenes"]) == 549  # the official Validation fold of the 3dod subset
