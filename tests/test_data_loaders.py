@@ -286,3 +286,17 @@ def test_split_files_fix_scenes_and_frames(tmp_path):
     assert item["images"].shape == (2, 3, 28, 56)
     again = train[(0, 2, 0.5, 123)]
     assert item["frames"] == again["frames"]
+
+
+def test_augmentation_keeps_geometry_and_shared_jitter(tmp_path):
+    from mvdepth.data.transforms import ColorJitter
+
+    shared = ColorJitter(p=1.0, p_gray=0.0, p_shared=1.0)
+    dataset, _ = megasynth(tmp_path, augment=True, color_jitter=shared)
+    plain, _ = megasynth(tmp_path / "plain", augment=False)
+    item, reference = dataset[0], plain[0]
+    assert item["frames"] == reference["frames"]
+    assert (item["images"] - reference["images"]).abs().max() > 0.02  # jittered
+    # Crop-scale augmentation changes K consistently: views still agree with each other.
+    agree, through = reprojection(item, 0, 1, tolerance=0.03)
+    assert agree > 0.5 and through < 0.08

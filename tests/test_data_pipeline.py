@@ -130,3 +130,12 @@ def test_frame_sampling_modes():
             assert best >= np.cos(np.deg2rad(60)) - 1e-9
     np.testing.assert_array_equal(sample_overlap(cams, 6, np.random.default_rng(3)),
                                   sample_overlap(cams, 6, np.random.default_rng(3)))  # fmt: skip
+
+
+def test_synthetic_endless_stream():
+    endless = SyntheticDataset(2, (28, 42), seed=1, length=None)
+    assert len(endless) == 2**62
+    far = endless[2**62 - 1]
+    assert far["images"].shape == (2, 3, 28, 42)
+    with pytest.raises(IndexError):
+        endless[2**62]

@@ -83,6 +83,8 @@ class MultiViewDataset(Dataset):
             ``<splits_dir>/<name>/val.json`` are held out.
         splits_dir: folder of the split files (default: the project's ``datasets/``).
         augment: colour jitter and crop-scale augmentation (default: on for ``train``).
+        color_jitter: the jitter to apply (default :class:`ColorJitter`'s VGGT settings; its
+            ``p_shared`` is the probability that all frames share one draw).
         crop_scale: VGGT's crop-scale draw ``min(1, U(a, b))`` per view.
         min_valid_fraction: a view with fewer valid depth pixels makes the sample unusable.
         max_skip_fraction: above this fraction of unusable samples (after 20 attempts) loading
@@ -109,6 +111,7 @@ class MultiViewDataset(Dataset):
         split_file: str | Path | None = None,
         splits_dir: str | Path = SPLITS_DIR,
         augment: bool | None = None,
+        color_jitter: ColorJitter | None = None,
         crop_scale: tuple[float, float] = (0.8, 1.2),
         min_valid_fraction: float = 0.01,
         max_skip_fraction: float = 0.05,
@@ -133,7 +136,7 @@ class MultiViewDataset(Dataset):
         self.sampling = sampling
         self.augment = split == "train" if augment is None else augment
         self.crop_scale = crop_scale
-        self.jitter = ColorJitter()
+        self.jitter = ColorJitter() if color_jitter is None else color_jitter
         self.min_valid_fraction = min_valid_fraction
         self.max_skip_fraction = max_skip_fraction
         self.max_retries = max_retries

@@ -209,7 +209,7 @@ class SyntheticDataset(Dataset):
         image_size: ``(H, W)``.
         seed: base seed.
         trajectory: a mode of :data:`TRAJECTORIES` or ``mixed``.
-        length: number of items (the scene space itself is unbounded).
+        length: number of items, or ``None`` for an endless stream (``2**62`` distinct scenes).
         num_primitives: ``[low, high)`` objects per scene.
         fov_degrees: range of the horizontal field of view.
         raycast_threads: see :meth:`SyntheticScene.render`.
@@ -223,7 +223,7 @@ class SyntheticDataset(Dataset):
         image_size: tuple[int, int],
         seed: int = 0,
         trajectory: Trajectory = "mixed",
-        length: int = 100_000,
+        length: int | None = 100_000,
         num_primitives: tuple[int, int] = (6, 14),
         fov_degrees: tuple[float, float] = (45.0, 75.0),
         raycast_threads: int | None = None,
@@ -238,7 +238,7 @@ class SyntheticDataset(Dataset):
         self.image_size = tuple(image_size)
         self.seed = seed
         self.trajectory = trajectory
-        self.length = length
+        self.length = 2**62 if length is None else length
         self.num_primitives = tuple(num_primitives)
         self.fov_degrees = tuple(fov_degrees)
         self.raycast_threads = raycast_threads
