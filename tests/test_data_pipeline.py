@@ -1,5 +1,7 @@
 """Per-view pipeline, frame sampling and the synthetic generator."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -59,6 +61,21 @@ def test_synthetic_is_deterministic_and_seeded():
     assert (val[0]["images"] - train[0]["images"]).abs().max() > 0.05
     with pytest.raises(ValueError, match="unknown dataset"):
         build_dataset("co4d", "/nowhere", num_views=2, image_size=(28, 42))
+
+
+def test_synthetic_trajectory_options():
+    """A list of modes mixes just those; a fixed orbit step fixes the view spacing."""
+    mixed = SyntheticDataset(2, (28, 42), trajectory=["pan", "dolly"], length=12)
+    assert {mixed[i]["scene"].rsplit("-", 1)[1] for i in range(12)} == {"pan", "dolly"}
+    item = SyntheticDataset(3, (28, 42), trajectory="orbit", orbit_step=(0.3, 0.3))[0]
+    centres = -torch.einsum(
+        "sji,sj->si", item["extrinsics"][:, :3, :3], item["extrinsics"][:, :3, 3]
+    )
+    # Chords of one circle, 1 and 2 steps apart (similarity-invariant ratio).
+    ratio = (centres[1] - centres[0]).norm() / (centres[2] - centres[0]).norm()
+    assert ratio.item() == pytest.approx(math.sin(0.15) / math.sin(0.3), rel=1e-4)
+    with pytest.raises(ValueError, match="trajectory"):
+        SyntheticDataset(2, (28, 42), trajectory=["orbit", "zoom"])
 
 
 def test_synthetic_depth_is_planar_z():

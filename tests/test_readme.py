@@ -13,7 +13,7 @@ def code_blocks(language: str) -> list[str]:
 
 
 def test_ci_runs_the_readme_install_and_test_commands():
-    install, test = (block.strip() for block in code_blocks("bash"))
+    install, test = (block.strip() for block in code_blocks("bash")[:2])
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     assert install in ci and test in ci
 

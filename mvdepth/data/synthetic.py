@@ -18,6 +18,7 @@ Camera trajectories control how rotation and translation change together:
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
@@ -51,8 +52,16 @@ def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
     return extrinsics
 
 
-def trajectory_cameras(mode: str, num_views: int, rng: np.random.Generator) -> np.ndarray:
-    """``(num_views, 4, 4)`` world-to-camera matrices for a trajectory ``mode``."""
+def trajectory_cameras(
+    mode: str,
+    num_views: int,
+    rng: np.random.Generator,
+    orbit_step: tuple[float, float] = (0.15, 0.45),
+) -> np.ndarray:
+    """``(num_views, 4, 4)`` world-to-camera matrices for a trajectory ``mode``.
+
+    ``orbit_step``: range of the angle (radians) between consecutive orbit views.
+    """
     radius = rng.uniform(3.0, 4.5)
     height = rng.uniform(-0.5, 1.5)
     azimuth = rng.uniform(0, 2 * np.pi)
@@ -60,7 +69,7 @@ def trajectory_cameras(mode: str, num_views: int, rng: np.random.Generator) -> n
     target = rng.normal(0, 0.3, 3)
     k = np.arange(num_views)
     if mode == "orbit":
-        angles = azimuth + k * rng.uniform(0.15, 0.45) * rng.choice([-1, 1])
+        angles = azimuth + k * rng.uniform(*orbit_step) * rng.choice([-1, 1])
         return np.stack(
             [
                 look_at(np.array([radius * np.cos(a), radius * np.sin(a), height]), target)
@@ -208,11 +217,14 @@ class SyntheticDataset(Dataset):
         num_views: views per sample.
         image_size: ``(H, W)``.
         seed: base seed.
-        trajectory: a mode of :data:`TRAJECTORIES` or ``mixed``.
+        trajectory: a mode of :data:`TRAJECTORIES`, ``mixed`` (one of them per scene) or a list
+            of modes to mix.
         length: number of items, or ``None`` for an endless stream (``2**62`` distinct scenes).
         num_primitives: ``[low, high)`` objects per scene.
         fov_degrees: range of the horizontal field of view.
         raycast_threads: see :meth:`SyntheticScene.render`.
+        orbit_step: range of the angle (radians) between consecutive ``orbit`` views; a
+            narrow range makes the normalised depth range narrow too (the demo's easy setting).
     """
 
     name = "synthetic"
@@ -222,15 +234,19 @@ class SyntheticDataset(Dataset):
         num_views: int,
         image_size: tuple[int, int],
         seed: int = 0,
-        trajectory: Trajectory = "mixed",
+        trajectory: Trajectory | Sequence[str] = "mixed",
         length: int | None = 100_000,
         num_primitives: tuple[int, int] = (6, 14),
         fov_degrees: tuple[float, float] = (45.0, 75.0),
         raycast_threads: int | None = None,
+        orbit_step: tuple[float, float] = (0.15, 0.45),
     ):
-        if trajectory not in TRAJECTORIES + ("mixed",):
+        modes = TRAJECTORIES if trajectory == "mixed" else trajectory
+        modes = (modes,) if isinstance(modes, str) else tuple(modes)
+        if not modes or any(m not in TRAJECTORIES for m in modes):
             raise ValueError(
-                f"trajectory must be one of {TRAJECTORIES + ('mixed',)}, got {trajectory!r}"
+                f"trajectory must be one of {TRAJECTORIES + ('mixed',)} or a list of them, "
+                f"got {trajectory!r}"
             )
         if num_views < 1:
             raise ValueError(f"num_views must be >= 1, got {num_views}")
@@ -238,10 +254,12 @@ class SyntheticDataset(Dataset):
         self.image_size = tuple(image_size)
         self.seed = seed
         self.trajectory = trajectory
+        self.modes = modes
         self.length = 2**62 if length is None else length
         self.num_primitives = tuple(num_primitives)
         self.fov_degrees = tuple(fov_degrees)
         self.raycast_threads = raycast_threads
+        self.orbit_step = tuple(orbit_step)
 
     def __len__(self) -> int:
         return self.length
@@ -251,14 +269,14 @@ class SyntheticDataset(Dataset):
         index, num_views, size, rng = resolve_item_key(
             key, self.seed, self.num_views, self.image_size, self.length
         )
-        mode = self.trajectory if self.trajectory != "mixed" else TRAJECTORIES[rng.integers(5)]
+        mode = self.modes[rng.integers(len(self.modes))] if len(self.modes) > 1 else self.modes[0]
         scene = SyntheticScene(rng, self.num_primitives)
         height, width = size
         focal = 0.5 * width / np.tan(np.deg2rad(rng.uniform(*self.fov_degrees)) / 2)
         intrinsics = np.array(
             [[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]]
         )
-        extrinsics = trajectory_cameras(mode, num_views, rng)
+        extrinsics = trajectory_cameras(mode, num_views, rng, self.orbit_step)
         images = np.empty((num_views, 3, *size), np.float32)  # written channel-first once
         depths = np.empty((num_views, *size), np.float32)
         for i, e in enumerate(extrinsics):

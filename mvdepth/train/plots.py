@@ -1,0 +1,58 @@
+"""Training curves from a run's ``metrics.jsonl`` (written next to it as ``curves.png``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def read_metrics(path: str | Path) -> list[dict]:
+    """The rows of a ``metrics.jsonl`` file (a truncated last line is ignored)."""
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a run killed mid-write leaves at most a partial last line
+    return rows
+
+
+def plot_curves(metrics: str | Path, out: str | Path) -> Path:
+    """Training loss (raw and smoothed) and, per validation set, the normalised-scale L1 with
+    the predict-the-mean-depth baseline; saved as a PNG at ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    rows = read_metrics(metrics)
+    train = [(r["step"], r["train/loss"]) for r in rows if "train/loss" in r]
+    val_keys = sorted({k for r in rows for k in r if k.startswith("val/") and k.endswith("/l1")})
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    if train:
+        steps, losses = np.array(train).T
+        axes[0].plot(steps, losses, color="0.75", linewidth=0.8, label="loss")
+        width = max(1, len(losses) // 20)
+        if len(losses) > width:
+            smooth = np.convolve(losses, np.ones(width) / width, mode="valid")
+            axes[0].plot(steps[width - 1 :], smooth, color="C0", label=f"mean of {width} logs")
+    axes[0].set(title="training loss (L1 + gradient)", xlabel="step", yscale="log")
+    axes[0].yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    axes[0].yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    axes[0].legend()
+    for i, key in enumerate(val_keys):
+        name = key[len("val/") : -len("/l1")]
+        points = [(r["step"], r[key]) for r in rows if key in r]
+        base = [(r["step"], r[f"val/{name}/mean_depth_l1"]) for r in rows if key in r]
+        axes[1].plot(*np.array(points).T, "o-", color=f"C{i}", label=f"{name}: model")
+        axes[1].plot(*np.array(base).T, "--", color=f"C{i}", label=f"{name}: training mean depth")
+    axes[1].set(title="validation L1 (normalised scale)", xlabel="step")
+    if val_keys:
+        axes[1].legend()
+    out = Path(out)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

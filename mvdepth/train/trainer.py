@@ -1,0 +1,452 @@
+"""The training loop: one code path for CPU, one GPU, DDP and multi-node (Hugging Face accelerate).
+
+``train(cfg)`` takes the composed Hydra config (``configs/train.yaml`` + an experiment) and
+runs it in ``cfg.run_dir``: ``checkpoints/`` (full state, atomic, the last ``train.keep``),
+``model.safetensors`` (weights-only export at the end), ``metrics.jsonl`` (one JSON object per
+log or validation event), ``curves.png`` (its plot, at the end), ``tensorboard/`` and
+``config.yaml``.
+
+Determinism: the data stream is a pure function of ``(seed, epoch, position)`` (see
+:class:`mvdepth.data.DynamicBatchSampler`) and items of their key, so ``resume`` continues with
+exactly the batches the run would have seen; with fixed seeds on CPU a resumed run reproduces
+the losses and weights of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import math
+import time
+from collections.abc import Iterator
+from contextlib import nullcontext
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.data import DataLoader
+from tqdm.auto import tqdm
+
+from mvdepth.data import DynamicBatchSampler, MixtureDataset, build_dataset, collate_views
+from mvdepth.model import build_model
+from mvdepth.train.checkpoint import (
+    resolve_resume,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from mvdepth.train.loss import DepthLoss
+from mvdepth.train.plots import plot_curves
+from mvdepth.train.schedule import lr_multiplier
+from mvdepth.utils.io import save_safetensors_atomic
+
+logger = logging.getLogger(__name__)
+
+
+class NonFiniteError(RuntimeError):
+    """Too many steps in a row had a non-finite loss or gradient."""
+
+
+def _options(entry) -> dict:
+    options = entry.get("options")
+    return {} if options is None else OmegaConf.to_container(options, resolve=True)
+
+
+def build_train_data(cfg: DictConfig, rank: int, world_size: int):
+    """The training mixture and its dynamic batch sampler from ``cfg.data``."""
+    data = cfg.data
+    width = int(data.image_width)
+    datasets, weights = [], []
+    for entry in data.train:
+        options = _options(entry)
+        datasets.append(
+            build_dataset(
+                entry.name,
+                entry.get("root"),
+                "train",
+                num_views=int(data.views[1]),
+                image_size=(width, width),
+                seed=int(cfg.seed),
+                **options,
+            )  # fmt: skip
+        )
+        weights.append(float(entry.get("weight", 1.0)))
+    mixture = MixtureDataset(datasets, weights)
+    sampler = DynamicBatchSampler(
+        mixture, int(cfg.train.batches_per_epoch), max_images=int(data.max_images),
+        views=tuple(data.views), aspects=tuple(data.aspects), seed=int(cfg.seed), rank=rank,
+        world_size=world_size,
+    )  # fmt: skip
+    return mixture, sampler
+
+
+def build_val_data(cfg: DictConfig) -> dict[str, tuple]:
+    """``{name: (dataset, number of items)}`` from ``cfg.data.val``."""
+    out = {}
+    for entry in cfg.data.get("val") or []:
+        options = _options(entry)
+        size = tuple(entry.get("image_size") or (cfg.data.image_width, cfg.data.image_width))
+        dataset = build_dataset(
+            entry.name, entry.get("root"), "val", num_views=int(entry.num_views),
+            image_size=size, seed=int(cfg.seed), **options,
+        )  # fmt: skip
+        items = entry.get("items")
+        count = len(dataset) if items is None else min(int(items), len(dataset))
+        out[entry.get("label", entry.name)] = (dataset, count)
+    return out
+
+
+def resolve_precision(setting: str, cuda: bool) -> str:
+    """accelerate's ``mixed_precision`` for ``train.precision``: ``auto`` is bf16 autocast on a
+    GPU and fp32 on a CPU; ``no``, ``bf16`` and ``fp16`` are taken as given."""
+    if setting == "auto":
+        return "bf16" if cuda else "no"
+    if setting not in ("no", "bf16", "fp16"):
+        raise ValueError(f"train.precision must be auto, no, bf16 or fp16, not {setting!r}")
+    return setting
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {
+        k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()
+    }
+
+
+def _trainable_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    names = {n for n, p in model.named_parameters() if p.requires_grad}
+    return {k: v.detach().cpu() for k, v in model.state_dict().items() if k in names}
+
+
+class Trainer:
+    """See the module docstring; ``Trainer(cfg).run()`` returns the final summary dict."""
+
+    def __init__(self, cfg: DictConfig):
+        from accelerate import Accelerator
+        from accelerate.utils import set_seed
+
+        self.cfg = cfg
+        train_cfg = cfg.train
+        precision = resolve_precision(train_cfg.get("precision", "auto"), torch.cuda.is_available())
+        self.accelerator = Accelerator(mixed_precision=precision, cpu=not torch.cuda.is_available())
+        self.device = self.accelerator.device
+        self.main = self.accelerator.is_main_process
+        self.run_dir = Path(cfg.run_dir)
+        self.checkpoints = self.run_dir / "checkpoints"
+        set_seed(int(cfg.seed))
+
+        self.model = build_model(cfg).to(self.device)
+        self.params = self.model.trainable_parameters()
+        self.optimizer = torch.optim.AdamW(
+            self.params, lr=float(train_cfg.lr), weight_decay=float(train_cfg.weight_decay)
+        )
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer,
+            lambda step: lr_multiplier(
+                step,
+                schedule=train_cfg.schedule,
+                total_steps=int(train_cfg.steps),
+                warmup_steps=int(train_cfg.warmup_steps),
+                lr=float(train_cfg.lr),
+                min_lr=float(train_cfg.min_lr),
+                decay_fraction=float(train_cfg.get("decay_fraction", 0.1)),
+            ),  # fmt: skip
+        )
+        self.loss_fn = DepthLoss(**OmegaConf.to_container(cfg.loss, resolve=True))
+        self.model, self.optimizer = self.accelerator.prepare(self.model, self.optimizer)
+
+        self.mixture, self.sampler = build_train_data(
+            cfg, self.accelerator.process_index, self.accelerator.num_processes
+        )
+        self.val_sets = build_val_data(cfg)
+        self.step = 0
+        self.nonfinite = {"total": 0, "in_a_row": 0}
+        self.depth_stats = torch.zeros(2, dtype=torch.float64)  # sum, count of train targets
+        self.resumed_from = self._maybe_resume(cfg.get("resume"))
+        self.data_epoch = self.sampler.epoch
+        self.writer = None
+        if self.main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            (self.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+
+    # --- state ------------------------------------------------------------------------------
+
+    @property
+    def unwrapped(self):
+        return self.accelerator.unwrap_model(self.model)
+
+    def state_dict(self) -> dict:
+        return {
+            "model": _trainable_state(self.unwrapped),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "step": self.step,
+            # Where the trainer stands in the stream (the loader may have prefetched further).
+            "sampler": {
+                "seed": self.sampler.seed,
+                "epoch": self.data_epoch,
+                "position": self.consumed,
+            },
+            "rng": rng_state(),
+            "nonfinite": dict(self.nonfinite),
+            "depth_stats": self.depth_stats.clone(),
+            "config": OmegaConf.to_container(self.cfg, resolve=True),
+        }
+
+    def _maybe_resume(self, resume) -> Path | None:
+        self.consumed = 0
+        path = resolve_resume(resume, self.checkpoints)
+        if path is None:
+            return None
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        missing, unexpected = self.unwrapped.load_state_dict(state["model"], strict=False)
+        trainable = {n for n, p in self.unwrapped.named_parameters() if p.requires_grad}
+        lacking = sorted(trainable & set(missing))
+        if unexpected or lacking:
+            raise RuntimeError(
+                f"{path} does not match this model: missing {lacking[:5]}, "
+                f"unexpected {sorted(unexpected)[:5]}"
+            )
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step = int(state["step"])
+        self.sampler.load_state_dict(state["sampler"])
+        self.consumed = int(state["sampler"]["position"])
+        set_rng_state(state["rng"])
+        self.nonfinite = dict(state["nonfinite"])
+        self.depth_stats = state["depth_stats"].clone()
+        if self.main:
+            logger.info("resumed from %s at step %d", path, self.step)
+        return path
+
+    def save(self) -> Path | None:
+        """Checkpoint (main process; all processes wait for it)."""
+        self.accelerator.wait_for_everyone()
+        path = None
+        if self.main:
+            path = save_checkpoint(
+                self.state_dict(), self.checkpoints, self.step, int(self.cfg.train.keep)
+            )
+        self.accelerator.wait_for_everyone()
+        return path
+
+    # --- data -------------------------------------------------------------------------------
+
+    def batches(self) -> Iterator[dict]:
+        """Micro-batches forever, epoch after epoch; ``self.consumed`` counts this epoch's."""
+        workers = int(self.cfg.data.get("num_workers", 0))
+        while True:
+            self.data_epoch = self.sampler.epoch
+            loader = DataLoader(
+                self.mixture, batch_sampler=self.sampler, collate_fn=collate_views,
+                num_workers=workers, pin_memory=self.device.type == "cuda",
+                prefetch_factor=2 if workers else None,
+            )  # fmt: skip
+            for batch in loader:
+                self.consumed += 1
+                yield batch
+            self.consumed = 0
+            self.sampler.set_epoch(self.data_epoch + 1)
+
+    def check_first_batch(self, batch: dict) -> None:
+        """Fail at the start, not at step 10,000, when data and model do not fit together."""
+        encoding = self.unwrapped.encoding
+        if encoding.uses_cameras and (
+            batch.get("extrinsics") is None or batch.get("intrinsics") is None
+        ):
+            raise ValueError(
+                f"the PE {encoding} needs cameras, but the training data gives none; use pe=rope "
+                "or pe=none, or data with extrinsics and intrinsics"
+            )
+        for key in ("images", "depths", "valid"):
+            if key not in batch:
+                raise ValueError(f"training batches need {key!r}; got keys {sorted(batch)}")
+
+    # --- steps ------------------------------------------------------------------------------
+
+    def forward_loss(self, batch: dict) -> dict[str, torch.Tensor]:
+        with self.accelerator.autocast():
+            out = self.model(batch["images"], batch["extrinsics"], batch["intrinsics"])
+        return self.loss_fn(out["depth"], batch["depths"], batch["valid"], out["depth_conf"])
+
+    def train_step(self, batches: Iterator[dict]) -> dict | None:
+        """One optimiser step over ``train.accumulation`` micro-batches; None when skipped."""
+        accumulation = int(self.cfg.train.get("accumulation", 1))
+        totals: dict[str, float] = {}
+        images = 0
+        skipped = None
+        for micro in range(accumulation):
+            batch = _to_device(next(batches), self.device)
+            if self.step == 0 and micro == 0:
+                self.check_first_batch(batch)
+            images += batch["images"].shape[0] * batch["images"].shape[1]
+            valid = batch["valid"]
+            self.depth_stats += torch.tensor(
+                [float(batch["depths"][valid].double().sum()), float(valid.sum())],
+                dtype=torch.float64,
+            )
+            sync = micro == accumulation - 1
+            context = nullcontext() if sync else self.accelerator.no_sync(self.model)
+            with context:
+                terms = self.forward_loss(batch)
+                # Every process must agree before backward (DDP reduces inside it).
+                finite = torch.tensor(float(torch.isfinite(terms["loss"])), device=self.device)
+                if (
+                    float(self.accelerator.reduce(finite, reduction="sum"))
+                    < self.accelerator.num_processes
+                ):
+                    skipped = "loss"
+                    break
+                self.accelerator.backward(terms["loss"] / accumulation)
+            for name, value in terms.items():
+                totals[name] = totals.get(name, 0.0) + float(value.detach()) / accumulation
+        grad_norm = float("nan")
+        if skipped is None:
+            grad_norm = float(
+                self.accelerator.clip_grad_norm_(self.params, float(self.cfg.train.clip_norm))
+            )
+            if not math.isfinite(grad_norm):
+                skipped = "gradient"
+        if skipped is not None:
+            self.optimizer.zero_grad(set_to_none=True)
+            self.nonfinite["total"] += 1
+            self.nonfinite["in_a_row"] += 1
+            logger.warning("step %d: non-finite %s, step skipped", self.step, skipped)
+            if self.nonfinite["in_a_row"] >= int(self.cfg.train.max_nonfinite):
+                path = self.save()
+                raise NonFiniteError(
+                    f"{self.nonfinite['in_a_row']} steps in a row had a non-finite {skipped} "
+                    f"(train.max_nonfinite={self.cfg.train.max_nonfinite}); last good state saved "
+                    f"as {path or self.checkpoints}. Lower train.lr or check the data."
+                )
+            return None
+        self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.nonfinite["in_a_row"] = 0
+        return {**totals, "grad_norm": grad_norm, "images": images}
+
+    # --- validation ---------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def validate(self, mean_depth: float | None = None) -> dict[str, float]:
+        """Per validation set: mean per-item L1 at the normalised scale, and the L1 of
+        predicting the training targets' mean depth everywhere (a floor any model must beat;
+        the mean of all targets trained on so far unless ``mean_depth`` is given)."""
+        model = self.model
+        model.eval()
+        if mean_depth is None:
+            mean_depth = float(self.depth_stats[0] / self.depth_stats[1].clamp(min=1))
+        rank, world = self.accelerator.process_index, self.accelerator.num_processes
+        results = {}
+        for name, (dataset, count) in self.val_sets.items():
+            sums = torch.zeros(3, dtype=torch.float64, device=self.device)
+            for i in range(rank, count, world):
+                batch = _to_device(collate_views([dataset[i]]), self.device)
+                with self.accelerator.autocast():
+                    out = model(batch["images"], batch["extrinsics"], batch["intrinsics"])
+                valid = batch["valid"]
+                target = batch["depths"][valid].double()
+                error = (out["depth"].float()[valid].double() - target).abs().mean()
+                baseline = (target - mean_depth).abs().mean()
+                sums += torch.stack([error, baseline, torch.ones_like(error)])
+            sums = self.accelerator.reduce(sums, reduction="sum")
+            n = float(sums[2].clamp(min=1))
+            results[f"val/{name}/l1"] = float(sums[0]) / n
+            results[f"val/{name}/mean_depth_l1"] = float(sums[1]) / n
+        model.train()
+        return results
+
+    # --- logging ------------------------------------------------------------------------------
+
+    def log(self, values: dict, step: int) -> None:
+        if not self.main:
+            return
+        if self.writer is None and self.cfg.train.get("tensorboard", True):
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(self.run_dir / "tensorboard"))
+        for key, value in values.items():
+            if self.writer is not None and isinstance(value, (int, float)):
+                self.writer.add_scalar(key, value, step)
+        with open(self.run_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps({"step": step, **values}) + "\n")
+
+    # --- the run ------------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        cfg = self.cfg.train
+        total = int(cfg.steps)
+        batches = self.batches()
+        summary: dict = {"resumed_from": str(self.resumed_from) if self.resumed_from else None}
+        if self.step == 0 and self.val_sets and cfg.get("validate_at_start", True):
+            # The step-0 baseline needs a training-target mean: the first batch's, which is
+            # then trained on as usual (put back in front of the stream).
+            first = next(batches)
+            batches = itertools.chain([first], batches)
+            valid = first["valid"]
+            mean = float(first["depths"][valid].double().mean())
+            summary["initial"] = values = self.validate(mean)
+            self.log(values, 0)
+            if self.main:
+                tqdm.write("step 0: " + ", ".join(f"{k} {v:.4f}" for k, v in values.items()))
+        bar = tqdm(
+            total=total,
+            initial=self.step,
+            desc="train",
+            unit="step",
+            disable=not self.main,
+            dynamic_ncols=True,
+        )
+        window_start, window_images = time.perf_counter(), 0
+        while self.step < total:
+            result = self.train_step(batches)
+            if result is None:
+                continue
+            self.step += 1
+            window_images += result["images"] * self.accelerator.num_processes
+            bar.update(1)
+            lr = self.scheduler.get_last_lr()[0]
+            if self.step % int(cfg.log_every) == 0 or self.step == total:
+                elapsed = time.perf_counter() - window_start
+                values = {f"train/{k}": v for k, v in result.items() if k not in ("images",)}
+                values["train/lr"] = lr
+                values["train/images_per_s"] = window_images / max(elapsed, 1e-9)
+                values["train/nonfinite_steps"] = self.nonfinite["total"]
+                if self.device.type == "cuda":
+                    values["train/gpu_memory_gb"] = torch.cuda.max_memory_allocated() / 2**30
+                self.log(values, self.step)
+                bar.set_postfix(
+                    loss=f"{result['loss']:.4f}",
+                    lr=f"{lr:.2e}",
+                    img_s=f"{values['train/images_per_s']:.1f}",
+                )
+                window_start, window_images = time.perf_counter(), 0
+            if self.val_sets and (self.step % int(cfg.val_every) == 0 or self.step == total):
+                values = self.validate()
+                self.log(values, self.step)
+                summary["final"] = values
+                if self.main:
+                    bar.write(
+                        f"step {self.step}: " + ", ".join(f"{k} {v:.4f}" for k, v in values.items())
+                    )
+            if self.step % int(cfg.save_every) == 0 or self.step == total:
+                self.save()
+        bar.close()
+        if self.main:
+            save_safetensors_atomic(
+                {k: v.detach().cpu().contiguous() for k, v in self.unwrapped.state_dict().items()},
+                self.run_dir / "model.safetensors",
+            )
+            if (self.run_dir / "metrics.jsonl").is_file():
+                plot_curves(self.run_dir / "metrics.jsonl", self.run_dir / "curves.png")
+        if self.writer is not None:
+            self.writer.close()
+        summary.update(step=self.step, nonfinite_steps=self.nonfinite["total"])
+        self.accelerator.wait_for_everyone()
+        return summary
+
+
+def train(cfg: DictConfig) -> dict:
+    """Run a training config (see the module docstring)."""
+    return Trainer(cfg).run()
