@@ -232,13 +232,39 @@ def test_nan_guard_skips_counts_and_stops_with_a_checkpoint(tmp_path, monkeypatc
     assert saved and torch.load(saved[-1], weights_only=False)["step"] == 3
 
 
+def test_non_finite_gradient_skips_the_step(tmp_path, monkeypatch):
+    trainer = Trainer(config(tmp_path, "resume=null"))
+    batch = next(trainer.batches())
+    clip = trainer.accelerator.clip_grad_norm_
+    monkeypatch.setattr(
+        trainer.accelerator, "clip_grad_norm_", lambda *a: torch.tensor(float("inf"))
+    )
+    before = weights(trainer)
+    assert trainer.train_step(iter([batch])) is None
+    assert trainer.nonfinite == {"total": 1, "in_a_row": 1}
+    assert all(torch.equal(before[k], v) for k, v in weights(trainer).items())
+    assert all(p.grad is None for p in trainer.params)  # nothing carried into the next step
+    monkeypatch.setattr(trainer.accelerator, "clip_grad_norm_", clip)
+    assert trainer.train_step(iter([batch])) is not None
+    assert trainer.nonfinite == {"total": 1, "in_a_row": 0}
+
+
 def test_camera_pe_without_cameras_fails_at_start(tmp_path):
     trainer = Trainer(
         config(tmp_path, "train.steps=2", "resume=null", "train.validate_at_start=false")
     )
-    batch = {"images": torch.zeros(1), "depths": torch.zeros(1), "valid": torch.zeros(1)}
+    # Only trainable parameters reach AdamW: the frozen backbone's do not.
+    optimised = {id(p) for group in trainer.optimizer.param_groups for p in group["params"]}
+    backbone = {id(p) for p in trainer.unwrapped.aggregator.patch_embed.parameters()}
+    assert optimised == {id(p) for p in trainer.unwrapped.parameters() if p.requires_grad}
+    assert backbone and not optimised & backbone
+    # Data without cameras: the first step fails, before any training.
+    stream = trainer.batches
+    no_cameras = ({**b, "extrinsics": None, "intrinsics": None} for b in stream())
+    trainer.batches = lambda: no_cameras
     with pytest.raises(ValueError, match="needs cameras"):
-        trainer.check_first_batch(batch)
+        trainer.run()
+    assert trainer.step == 0
 
 
 def test_cli_runs_the_demo_for_a_few_steps(tmp_path):

@@ -160,6 +160,7 @@ class Trainer:
         )
         self.val_sets = build_val_data(cfg)
         self.step = 0
+        self.checked = False
         self.nonfinite = {"total": 0, "in_a_row": 0}
         self.depth_stats = torch.zeros(2, dtype=torch.float64)  # sum, count of train targets
         self.resumed_from = self._maybe_resume(cfg.get("resume"))
@@ -277,8 +278,9 @@ class Trainer:
         skipped = None
         for micro in range(accumulation):
             batch = _to_device(next(batches), self.device)
-            if self.step == 0 and micro == 0:
+            if not self.checked:  # the first batch of this run, fresh or resumed
                 self.check_first_batch(batch)
+                self.checked = True
             images += batch["images"].shape[0] * batch["images"].shape[1]
             valid = batch["valid"]
             self.depth_stats += torch.tensor(
