@@ -336,14 +336,18 @@ def test_paper_config_is_the_paper_recipe_with_only_the_pe_switched(tmp_path, pe
 
 
 def test_curves_from_metrics_with_a_torn_last_line(tmp_path):
-    from mvdepth.train.plots import plot_curves, read_metrics
+    from mvdepth.train.plots import plot_curves
+    from mvdepth.utils.io import append_jsonl, read_jsonl
 
     metrics = tmp_path / "metrics.jsonl"
     lines = [f'{{"step": {s}, "train/loss": {3.0 / s}}}' for s in range(1, 41)]
     lines += ['{"step": 0, "val/a/l1": 2.0, "val/a/mean_depth_l1": 1.5}']
     lines += ['{"step": 40, "val/a/l1": 1.0, "val/a/mean_depth_l1": 1.5}', '{"step": 41, "tr']
     metrics.write_text("\n".join(lines))
-    rows = read_metrics(metrics)
+    rows = read_jsonl(metrics)
     assert len(rows) == 42 and rows[-1]["val/a/l1"] == 1.0
+    append_jsonl(metrics, [{"step": 42, "train/loss": 0.1}])  # a resumed run goes on writing
+    rows = read_jsonl(metrics)
+    assert len(rows) == 43 and rows[-1] == {"step": 42, "train/loss": 0.1}
     png = plot_curves(metrics, tmp_path / "curves.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 10_000

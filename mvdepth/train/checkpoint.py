@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import DictConfig, OmegaConf
 
 _NAME = re.compile(r"checkpoint-(\d+)\.pt$")
 
@@ -79,3 +80,74 @@ def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# --- models from checkpoints ------------------------------------------------------------------
+
+
+def seeded_model(cfg: DictConfig) -> torch.nn.Module:
+    """``build_model(cfg)`` after seeding every RNG with ``cfg.seed``: the model the trainer
+    starts from. Checkpoints hold only the trainable weights, so a randomly initialised frozen
+    backbone (``weights: none``, tests and the demo) is rebuilt identically from the seed."""
+    from accelerate.utils import set_seed
+
+    from mvdepth.model import build_model
+
+    set_seed(int(cfg.seed))
+    return build_model(cfg)
+
+
+def load_trainable_weights(model: torch.nn.Module, weights: dict, source: str | Path) -> None:
+    """Load a checkpoint's trainable weights; every trainable parameter must be there."""
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    lacking = sorted(trainable & set(missing))
+    if unexpected or lacking:
+        raise RuntimeError(
+            f"{source} does not match this model: missing {lacking[:5]}, "
+            f"unexpected {sorted(unexpected)[:5]}"
+        )
+
+
+def load_model(path: str | Path, overrides: list[str] | tuple[str, ...] = ()):
+    """A trained model for inference: ``(model in eval mode, config, step)``.
+
+    ``path``: a ``checkpoint-<step>.pt`` (its config is inside), a ``model.safetensors`` with
+    the run's ``config.yaml`` beside it, or a run directory (its ``model.safetensors`` if the run
+    finished, else its newest checkpoint). ``overrides``: ``key=value`` config changes, e.g.
+    ``model.backbone.weights=/new/place/dinov2.pth`` after moving files.
+    """
+    from mvdepth.model.backbone import load_state_dict_file
+
+    path = Path(path)
+    if path.is_dir():
+        final = path / "model.safetensors"
+        found = list_checkpoints(path / "checkpoints")
+        if not final.is_file() and not found:
+            raise FileNotFoundError(f"{path}: no model.safetensors and no checkpoints/")
+        path = final if final.is_file() else found[-1]
+    if not path.is_file():
+        raise FileNotFoundError(f"model file {path} does not exist")
+    if path.suffix == ".pt":
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if not isinstance(state, dict) or "model" not in state or "config" not in state:
+            raise ValueError(f"{path} is not an mvdepth training checkpoint")
+        cfg, weights, step = OmegaConf.create(state["config"]), state["model"], state["step"]
+    else:
+        config = path.parent / "config.yaml"
+        if not config.is_file():
+            raise FileNotFoundError(f"{path}: the run's config.yaml is not beside it ({config})")
+        cfg, weights, step = OmegaConf.load(config), load_state_dict_file(path), None
+    if overrides:
+        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+    model = seeded_model(cfg)
+    if path.suffix == ".pt":
+        load_trainable_weights(model, weights, path)
+    else:
+        missing, unexpected = model.load_state_dict(weights, strict=False)
+        if missing or unexpected:
+            raise RuntimeError(
+                f"{path} does not match this model: missing {missing[:5]}, unexpected "
+                f"{unexpected[:5]}"
+            )
+    return model.eval(), cfg, step

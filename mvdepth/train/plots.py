@@ -2,21 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
-
-def read_metrics(path: str | Path) -> list[dict]:
-    """The rows of a ``metrics.jsonl`` file (a truncated last line is ignored)."""
-    rows = []
-    for line in Path(path).read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue  # a run killed mid-write leaves at most a partial last line
-    return rows
+from mvdepth.utils.io import read_jsonl
 
 
 def plot_curves(metrics: str | Path, out: str | Path) -> Path:
@@ -28,7 +18,7 @@ def plot_curves(metrics: str | Path, out: str | Path) -> Path:
     import matplotlib.pyplot as plt
     import matplotlib.ticker
 
-    rows = read_metrics(metrics)
+    rows = read_jsonl(metrics)
     train = [(r["step"], r["train/loss"]) for r in rows if "train/loss" in r]
     val_keys = sorted({k for r in rows for k in r if k.startswith("val/") and k.endswith("/l1")})
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)

@@ -15,7 +15,6 @@ the losses and weights of an uninterrupted one.
 from __future__ import annotations
 
 import itertools
-import json
 import logging
 import math
 import time
@@ -29,17 +28,19 @@ from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
 from mvdepth.data import DynamicBatchSampler, MixtureDataset, build_dataset, collate_views
-from mvdepth.model import build_model
+from mvdepth.eval.evaluate import build_val_sets, evaluate_dataset
 from mvdepth.train.checkpoint import (
+    load_trainable_weights,
     resolve_resume,
     rng_state,
     save_checkpoint,
+    seeded_model,
     set_rng_state,
 )
 from mvdepth.train.loss import DepthLoss
 from mvdepth.train.plots import plot_curves
 from mvdepth.train.schedule import lr_multiplier
-from mvdepth.utils.io import save_safetensors_atomic
+from mvdepth.utils.io import append_jsonl, save_safetensors_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -81,22 +82,6 @@ def build_train_data(cfg: DictConfig, rank: int, world_size: int):
     return mixture, sampler
 
 
-def build_val_data(cfg: DictConfig) -> dict[str, tuple]:
-    """``{name: (dataset, number of items)}`` from ``cfg.data.val``."""
-    out = {}
-    for entry in cfg.data.get("val") or []:
-        options = _options(entry)
-        size = tuple(entry.get("image_size") or (cfg.data.image_width, cfg.data.image_width))
-        dataset = build_dataset(
-            entry.name, entry.get("root"), "val", num_views=int(entry.num_views),
-            image_size=size, seed=int(cfg.seed), **options,
-        )  # fmt: skip
-        items = entry.get("items")
-        count = len(dataset) if items is None else min(int(items), len(dataset))
-        out[entry.get("label", entry.name)] = (dataset, count)
-    return out
-
-
 def resolve_precision(setting: str, cuda: bool) -> str:
     """accelerate's ``mixed_precision`` for ``train.precision``: ``auto`` is bf16 autocast on a
     GPU and fp32 on a CPU; ``no``, ``bf16`` and ``fp16`` are taken as given."""
@@ -123,7 +108,6 @@ class Trainer:
 
     def __init__(self, cfg: DictConfig):
         from accelerate import Accelerator
-        from accelerate.utils import set_seed
 
         self.cfg = cfg
         train_cfg = cfg.train
@@ -133,9 +117,7 @@ class Trainer:
         self.main = self.accelerator.is_main_process
         self.run_dir = Path(cfg.run_dir)
         self.checkpoints = self.run_dir / "checkpoints"
-        set_seed(int(cfg.seed))
-
-        self.model = build_model(cfg).to(self.device)
+        self.model = seeded_model(cfg).to(self.device)
         self.params = self.model.trainable_parameters()
         self.optimizer = torch.optim.AdamW(
             self.params, lr=float(train_cfg.lr), weight_decay=float(train_cfg.weight_decay)
@@ -158,7 +140,7 @@ class Trainer:
         self.mixture, self.sampler = build_train_data(
             cfg, self.accelerator.process_index, self.accelerator.num_processes
         )
-        self.val_sets = build_val_data(cfg)
+        self.val_sets = build_val_sets(cfg)
         self.step = 0
         self.checked = False
         self.nonfinite = {"total": 0, "in_a_row": 0}
@@ -200,14 +182,7 @@ class Trainer:
         if path is None:
             return None
         state = torch.load(path, map_location="cpu", weights_only=False)
-        missing, unexpected = self.unwrapped.load_state_dict(state["model"], strict=False)
-        trainable = {n for n, p in self.unwrapped.named_parameters() if p.requires_grad}
-        lacking = sorted(trainable & set(missing))
-        if unexpected or lacking:
-            raise RuntimeError(
-                f"{path} does not match this model: missing {lacking[:5]}, "
-                f"unexpected {sorted(unexpected)[:5]}"
-            )
+        load_trainable_weights(self.unwrapped, state["model"], path)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
@@ -332,31 +307,22 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self, mean_depth: float | None = None) -> dict[str, float]:
-        """Per validation set: mean per-item L1 at the normalised scale, and the L1 of
+        """Per validation set, the metrics of :mod:`mvdepth.eval.metrics` at the normalised
+        scale (``val/<set>/l1`` is the paper's curve) and ``mean_depth_l1``: the L1 of
         predicting the training targets' mean depth everywhere (a floor any model must beat;
         the mean of all targets trained on so far unless ``mean_depth`` is given)."""
-        model = self.model
-        model.eval()
         if mean_depth is None:
             mean_depth = float(self.depth_stats[0] / self.depth_stats[1].clamp(min=1))
         rank, world = self.accelerator.process_index, self.accelerator.num_processes
         results = {}
         for name, (dataset, count) in self.val_sets.items():
-            sums = torch.zeros(3, dtype=torch.float64, device=self.device)
-            for i in range(rank, count, world):
-                batch = _to_device(collate_views([dataset[i]]), self.device)
-                with self.accelerator.autocast():
-                    out = model(batch["images"], batch["extrinsics"], batch["intrinsics"])
-                valid = batch["valid"]
-                target = batch["depths"][valid].double()
-                error = (out["depth"].float()[valid].double() - target).abs().mean()
-                baseline = (target - mean_depth).abs().mean()
-                sums += torch.stack([error, baseline, torch.ones_like(error)])
-            sums = self.accelerator.reduce(sums, reduction="sum")
-            n = float(sums[2].clamp(min=1))
-            results[f"val/{name}/l1"] = float(sums[0]) / n
-            results[f"val/{name}/mean_depth_l1"] = float(sums[1]) / n
-        model.train()
+            means = evaluate_dataset(
+                self.model, dataset, range(rank, count, world), device=self.device,
+                autocast=self.accelerator.autocast, mean_depth=mean_depth,
+            )["normalised"]  # fmt: skip
+            state = self.accelerator.reduce(means.state().to(self.device), reduction="sum")
+            means.load_state(state)
+            results.update({f"val/{name}/{k}": v for k, v in means.means().items()})
         return results
 
     # --- logging ------------------------------------------------------------------------------
@@ -371,8 +337,7 @@ class Trainer:
         for key, value in values.items():
             if self.writer is not None and isinstance(value, (int, float)):
                 self.writer.add_scalar(key, value, step)
-        with open(self.run_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps({"step": step, **values}) + "\n")
+        append_jsonl(self.run_dir / "metrics.jsonl", [{"step": step, **values}])
 
     # --- the run ------------------------------------------------------------------------------
 

@@ -1,0 +1,131 @@
+"""Depth metrics on hand-made inputs, and mvdepth-eval on a tiny trained run."""
+
+import json
+import math
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from mvdepth.config import CONFIG_DIR
+from mvdepth.eval import cli as eval_cli
+from mvdepth.eval.metrics import MetricMeans, alignment_scale, depth_metrics
+from mvdepth.train.trainer import Trainer
+from mvdepth.utils.io import read_jsonl
+
+
+def test_metrics_by_hand():
+    target = torch.tensor([1.0, 2.0, 4.0, 8.0]).reshape(1, 1, 2, 2)
+    depth = torch.tensor([1.0, 3.0, 2.0, 8.0]).reshape(1, 1, 2, 2)
+    valid = torch.ones_like(target, dtype=torch.bool)
+    m = depth_metrics(depth, target, valid)
+    assert m["l1"].item() == pytest.approx((0 + 1 + 2 + 0) / 4)
+    assert m["absrel"].item() == pytest.approx((0 + 0.5 + 0.5 + 0) / 4)
+    assert m["rmse"].item() == pytest.approx(math.sqrt((1 + 4) / 4))
+    # ratios max(d/t, t/d): 1, 1.5, 2, 1 -> below 1.25: 2 of 4; below 1.5625 and 1.953: 3
+    assert m["delta1"].item() == 0.5 and m["delta2"].item() == m["delta3"].item() == 0.75
+    assert m["pixels"].item() == 4
+    # Invalid pixels, non-finite or non-positive targets and max_depth drop out.
+    valid[0, 0, 0, 1] = False
+    target2 = target.clone()
+    target2[0, 0, 1, 1] = float("nan")
+    m = depth_metrics(depth, target2, valid)
+    assert m["l1"].item() == pytest.approx(2 / 2) and m["pixels"].item() == 2
+    m = depth_metrics(depth, target, torch.ones_like(valid), max_depth=4.0)
+    assert m["l1"].item() == pytest.approx(3 / 3)
+    # Dataset units: both depths times the sample's scale.
+    m = depth_metrics(depth, target, torch.ones_like(valid), scale=torch.tensor([2.0]))
+    assert m["l1"].item() == pytest.approx(1.5) and m["absrel"].item() == pytest.approx(0.25)
+    # A sample without valid pixels: NaN metrics, counted apart by MetricMeans.
+    empty = depth_metrics(depth, target, torch.zeros_like(valid))
+    assert math.isnan(empty["l1"].item()) and empty["pixels"].item() == 0
+    means = MetricMeans()
+    means.add(depth_metrics(depth, target, torch.ones_like(valid)))
+    means.add(empty)
+    assert means.count == 1 and means.empty == 1 and means.means()["l1"] == pytest.approx(0.75)
+    copy = MetricMeans()
+    copy.load_state(means.state())
+    assert copy.means() == means.means()
+    with pytest.raises(ValueError, match="B, S, H, W"):
+        depth_metrics(depth[0], target[0], valid[0])
+
+
+def test_alignment():
+    target = torch.rand(2, 3, 4, 5, generator=torch.Generator().manual_seed(0)) + 0.5
+    factors = torch.tensor([[2.0, 3.0, 4.0], [0.5, 0.5, 0.5]])
+    depth = target / factors[..., None, None]
+    valid = torch.ones_like(target, dtype=torch.bool)
+    torch.testing.assert_close(alignment_scale(depth, target, valid, "median"), factors)
+    torch.testing.assert_close(alignment_scale(depth, target, valid, "none"), torch.ones(2, 3))
+    scene = alignment_scale(depth, target, valid, "scene")
+    assert torch.allclose(scene[1], torch.full((3,), 0.5)) and scene[0].unique().numel() == 1
+    m = depth_metrics(depth, target, valid, alignment="median")
+    assert m["l1"].max().item() < 1e-6 and m["delta1"].min().item() == 1.0
+    assert depth_metrics(depth, target, valid, alignment="scene")["l1"][1].item() < 1e-6
+    with pytest.raises(ValueError, match="alignment"):
+        alignment_scale(depth, target, valid, "affine")
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("run")
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=[
+            "experiment=demo", f"run_dir={run_dir}", "train.steps=4", "train.save_every=2",
+            "train.val_every=4", "train.tensorboard=false", "data.image_width=56",
+            "data.max_images=4", "data.views=[2,2]", "data.val.0.items=3",
+            "data.val.0.image_size=[28,56]", "model.backbone.embed_dim=32",
+            "model.aggregator.embed_dim=32", "resume=null",
+        ])  # fmt: skip
+    summary = Trainer(cfg).run()
+    return run_dir, summary
+
+
+def test_eval_reproduces_validation_and_resumes(trained_run, tmp_path, monkeypatch, capsys):
+    run_dir, summary = trained_run
+    out = tmp_path / "eval"
+    eval_cli.main([str(run_dir), "--out", str(out)])
+    rows = read_jsonl(out / "results.jsonl")
+    results = [r for r in rows if "dataset" in r]
+    # checkpoints at steps 2 and 4, and the final model.safetensors; two unit systems each.
+    assert len(results) == 6 and sum(1 for r in rows if r.get("complete")) == 3
+    final = [r for r in results if r["step"] == 4 and r["units"] == "normalised"][0]
+    assert final["l1"] == pytest.approx(summary["final"]["val/synthetic/l1"], rel=1e-6)
+    weights = [r for r in results if r["checkpoint"].endswith("model.safetensors")]
+    assert all(r["l1"] == pytest.approx(final["l1"], rel=1e-6) for r in weights[:1])
+    units = {r["units"]: r for r in results if r["step"] == 4}
+    assert units["dataset"]["l1"] != pytest.approx(units["normalised"]["l1"])
+    assert units["dataset"]["absrel"] == pytest.approx(units["normalised"]["absrel"])
+    table = (out / "results.md").read_text()
+    assert "### synthetic (normalised scale)" in table and "checkpoint-00000004.pt" in table
+    assert (out / "results.csv").read_text().splitlines()[0].startswith("checkpoint,step,pe")
+    assert len(json.loads((out / "results.json").read_text())) == 6
+    # Resume: nothing is recomputed, even after a kill left a torn line behind.
+    with open(out / "results.jsonl", "a") as f:
+        f.write('{"checkpoint": "x", "dat')
+
+    def no_loading(*args, **kwargs):
+        raise AssertionError("a finished checkpoint was evaluated again")
+
+    monkeypatch.setattr("mvdepth.train.checkpoint.load_model", no_loading)
+    eval_cli.main([str(run_dir), "--out", str(out)])
+    assert "checkpoint-00000002.pt" in capsys.readouterr().out
+    # Other settings are new rows, not mixed with the old ones.
+    monkeypatch.undo()
+    eval_cli.main([str(run_dir / "model.safetensors"), "--out", str(out), "--alignment", "median"])
+    median = [
+        r
+        for r in read_jsonl(out / "results.jsonl")
+        if r.get("settings", {}).get("alignment") == "median" and "dataset" in r
+    ]
+    assert (
+        len(median) == 2
+        and json.loads((out / "results.json").read_text())[0]["settings"]["alignment"] == "median"
+    )
+
+
+def test_eval_errors(tmp_path):
+    with pytest.raises(SystemExit, match="neither"):
+        eval_cli.main([str(tmp_path / "missing")])
+    with pytest.raises(SystemExit, match="no checkpoints"):
+        eval_cli.main([str(tmp_path)])
