@@ -9,6 +9,8 @@ from mvdepth.geometry import (
     RULE_DEPTH,
     camera_centers,
     crop_intrinsics,
+    denormalize_extrinsics,
+    denormalize_points,
     depth_to_world_points,
     invert_extrinsics,
     invert_intrinsics,
@@ -173,3 +175,17 @@ def test_normalize_scene_pure_rotation_falls_back_to_depth():
         normalize_scene(extrinsics)
     with pytest.raises(ValueError, match="no valid pixel"):
         normalize_scene(extrinsics, depth, torch.zeros_like(valid), k.expand(2, 3, 3))
+
+
+def test_denormalize_undoes_normalize_scene():
+    """Points and cameras of a normalised scene map back to the original world exactly."""
+    extrinsics, intrinsics = (c[0] for c in random_cameras(1, 4, (6, 8), seed=3))
+    generator = torch.Generator().manual_seed(3)
+    depth = torch.rand(4, 6, 8, generator=generator, dtype=torch.float64) + 1
+    normalized = normalize_scene(extrinsics, depth)
+    scale = 1 / normalized.scale
+    restored = denormalize_extrinsics(normalized.extrinsics, extrinsics[0], scale)
+    torch.testing.assert_close(restored, extrinsics)
+    points = depth_to_world_points(normalized.depth, normalized.extrinsics, intrinsics)
+    world = denormalize_points(points, extrinsics[0], scale)
+    torch.testing.assert_close(world, depth_to_world_points(depth, extrinsics, intrinsics))

@@ -4,7 +4,10 @@
 ``Dataset`` whose items are dicts with ``images (S, 3, H, W)`` in ``[0, 1]``, ``depths (S, H, W)``
 (0 = invalid), ``valid (S, H, W)``, ``intrinsics (S, 3, 3)`` (pixels of the returned images),
 ``extrinsics (S, 4, 4)`` (world-to-camera OpenCV, normalised: frame 0 identity, mean distance
-of the other centres 1), ``scale`` (the factor the scene's lengths were divided by), ``scene``
+of the other centres 1), ``scale`` (the factor the scene's lengths were divided by),
+``reference_extrinsics (4, 4)`` float64 (frame 0's world-to-camera in the dataset's own world
+frame and units: with ``scale`` it undoes the normalisation, see
+:func:`mvdepth.geometry.denormalize_points`), ``scene``
 and ``frames`` (the dataset's own ids) and ``skipped`` (reasons of unusable samples this item
 replaced).
 """

@@ -310,9 +310,8 @@ class MultiViewDataset(Dataset):
         depth = torch.from_numpy(np.stack([v.depth for v in views]))
         valid = depth > 0
         intrinsics = torch.from_numpy(np.stack([v.intrinsics for v in views]))
-        normalized = normalize_scene(
-            torch.from_numpy(np.stack(extrinsics)), depth, valid, intrinsics
-        )
+        extrinsics = torch.from_numpy(np.stack(extrinsics))
+        normalized = normalize_scene(extrinsics, depth, valid, intrinsics)
         return {
             "images": images.contiguous(),
             "depths": normalized.depth.float(),
@@ -320,6 +319,7 @@ class MultiViewDataset(Dataset):
             "intrinsics": intrinsics.float(),
             "extrinsics": normalized.extrinsics.float(),
             "scale": float(1.0 / normalized.scale),  # what the scene was divided by
+            "reference_extrinsics": extrinsics[0].double(),  # frame 0 in the dataset's world
             "scene": entry.scene,
             "frames": [entry.frames[i] for i in chosen],
         }

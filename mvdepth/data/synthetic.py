@@ -295,6 +295,7 @@ class SyntheticDataset(Dataset):
             "intrinsics": torch.from_numpy(intrinsics).float().expand(num_views, 3, 3).clone(),
             "extrinsics": normalized.extrinsics.float(),
             "scale": float(1.0 / normalized.scale),  # what the scene was divided by
+            "reference_extrinsics": torch.from_numpy(extrinsics[0]),  # frame 0 in world
             "scene": f"synthetic-{self.seed}-{index}-{mode}",
             "frames": [f"{i:03d}" for i in range(num_views)],
             "skipped": [],

@@ -21,6 +21,8 @@ from mvdepth.geometry.normalization import (
     RULE_CAMERAS,
     RULE_DEPTH,
     NormalizedScene,
+    denormalize_extrinsics,
+    denormalize_points,
     normalize_scene,
 )
 
@@ -31,6 +33,8 @@ __all__ = [
     "NormalizedScene",
     "camera_centers",
     "crop_intrinsics",
+    "denormalize_extrinsics",
+    "denormalize_points",
     "depth_to_world_points",
     "invert_extrinsics",
     "invert_intrinsics",

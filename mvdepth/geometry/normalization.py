@@ -127,3 +127,29 @@ def _mean_point_distance(
     distance = torch.sqrt(dx * dx + dy * dy + dz * dz)
     # Masked sum rather than boolean indexing (which compacts, and is 10x slower here).
     return torch.where(mask, distance, 0).sum(dtype=torch.float64) / mask.sum()
+
+
+def denormalize_points(
+    points: Tensor, reference_extrinsics: Tensor, scale: float | Tensor
+) -> Tensor:
+    """Points ``(..., 3)`` of a normalised scene back in the original world frame and units.
+
+    Args:
+        reference_extrinsics: ``(4, 4)`` frame 0's original world-to-camera (a dataset item's
+            ``reference_extrinsics``).
+        scale: what the scene was divided by (an item's ``scale``; ``1 / NormalizedScene.scale``).
+    """
+    reference = reference_extrinsics.to(points.dtype)
+    rotation, translation = reference[:3, :3], reference[:3, 3]
+    # The normalised world is frame 0's camera frame, scaled: x' = (R0 x + t0) / scale.
+    return (points * scale - translation) @ rotation
+
+
+def denormalize_extrinsics(
+    extrinsics: Tensor, reference_extrinsics: Tensor, scale: float | Tensor
+) -> Tensor:
+    """Normalised world-to-camera ``(..., 4, 4)`` -> the original world frame and units
+    (the inverse of :func:`normalize_scene` given frame 0's original extrinsics and the scale)."""
+    unscaled = extrinsics.clone()
+    unscaled[..., :3, 3] = extrinsics[..., :3, 3] * scale
+    return unscaled @ reference_extrinsics.to(extrinsics.dtype)

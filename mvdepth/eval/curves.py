@@ -1,0 +1,335 @@
+"""Validation curves of training runs, compared across positional encodings (the paper's figure).
+
+Each run directory (written by :mod:`mvdepth.train.trainer`) holds ``config.yaml`` (``pe.name``,
+``seed``, ``name``) and ``metrics.jsonl``, whose validation rows carry ``val/<dataset>/<metric>``.
+Per dataset and PE, every run's curve is EMA-smoothed (decay per ``per`` iterations, so
+irregularly spaced validations are weighted by the iterations between them), the seeds are
+restricted to the steps they all share, and their mean and standard deviation are plotted::
+
+    runs = load_runs(["runs/paper_depth"])  # a parent folder expands to the runs below it
+    plot_pe_curves(runs, out="figures/pe_curves")  # figures/pe_curves.png and .pdf
+    print(summary_table(runs))
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from mvdepth.utils.io import read_jsonl
+
+METRIC_LABELS = {"l1": "L1 (normalised scale)"}
+"""Y-axis wording per metric (``validation <label>``); other metrics are named as they are."""
+
+
+@dataclass(eq=False)
+class Run:
+    """One training run: its directory, PE, seed, experiment name and validation curves.
+
+    ``curves[dataset][metric]`` is ``(steps, values)``: float arrays, steps strictly
+    increasing (a step logged twice, e.g. re-run after a resume, keeps its last value).
+    """
+
+    path: Path
+    pe: str
+    seed: int
+    name: str
+    curves: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]
+
+
+class Aggregate(NamedTuple):
+    """One PE's smoothed curve over seeds: mean and standard deviation (``ddof=1``; zeros for a
+    single seed) at the ``steps`` all its runs share."""
+
+    steps: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    n_seeds: int
+
+
+# --- loading ----------------------------------------------------------------------------------
+
+
+def _run_dirs(path: Path) -> list[Path]:
+    """``path`` itself if it is a run directory, else every run directory below it."""
+    if (path / "metrics.jsonl").is_file():
+        return [path]
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: no such run directory")
+    if (path / "config.yaml").is_file():
+        raise FileNotFoundError(f"{path}: run directory without metrics.jsonl")
+    found = sorted({p.parent for p in path.rglob("metrics.jsonl")})
+    if not found:
+        raise FileNotFoundError(f"{path}: no metrics.jsonl in or below it")
+    for config in sorted(path.rglob("config.yaml")):
+        if not any(d == config.parent or d in config.parents for d in found):
+            warnings.warn(
+                f"{config.parent}: config.yaml without metrics.jsonl, skipped", stacklevel=3
+            )
+    return found
+
+
+def _read_config(run_dir: Path) -> tuple[str, int, str]:
+    """``(pe.name, seed, name)`` from a run's ``config.yaml``."""
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir}: run directory without config.yaml")
+    try:
+        cfg = OmegaConf.load(path)
+        values = [OmegaConf.select(cfg, key) for key in ("pe.name", "seed", "name")]
+    except Exception as error:  # YAML and interpolation errors: name the file
+        raise ValueError(f"{path}: unreadable config ({error})") from error
+    missing = [k for k, v in zip(("pe.name", "seed", "name"), values, strict=True) if v is None]
+    if missing:
+        raise ValueError(f"{path}: missing {', '.join(missing)}")
+    pe, seed, name = values
+    return str(pe), int(seed), str(name)
+
+
+def _read_curves(path: Path) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """``{dataset: {metric: (steps, values)}}`` from the ``val/<dataset>/<metric>`` entries."""
+    points: dict[str, dict[str, dict[float, float]]] = {}
+    for row in read_jsonl(path):
+        for key, value in row.items():
+            parts = key.split("/", 2)
+            if len(parts) == 3 and parts[0] == "val" and "step" in row:
+                curve = points.setdefault(parts[1], {}).setdefault(parts[2], {})
+                curve[float(row["step"])] = float(value)  # a re-logged step keeps its last value
+    return {
+        dataset: {
+            metric: (np.array(sorted(curve)), np.array([curve[s] for s in sorted(curve)]))
+            for metric, curve in metrics.items()
+        }
+        for dataset, metrics in points.items()
+    }
+
+
+def _check_unique(runs: Sequence[Run]) -> None:
+    seen: dict[tuple[str, int], Path] = {}
+    for run in runs:
+        other = seen.setdefault((run.pe, run.seed), run.path)
+        if other != run.path:
+            raise ValueError(
+                f"duplicate (pe, seed) = ({run.pe!r}, {run.seed}): {other} and {run.path}"
+            )
+
+
+def load_runs(paths: Sequence[str | Path]) -> list[Run]:
+    """The runs at ``paths``: run directories, or folders whose run directories (any directory
+    with a ``metrics.jsonl``) lie below them. Raises naming the path for a run directory without
+    ``metrics.jsonl`` or ``config.yaml`` and for two runs with the same ``(pe, seed)``."""
+    run_dirs: list[Path] = []
+    for path in paths:
+        for run_dir in _run_dirs(Path(path)):
+            if run_dir.resolve() not in {d.resolve() for d in run_dirs}:
+                run_dirs.append(run_dir)
+    runs = []
+    for run_dir in run_dirs:
+        pe, seed, name = _read_config(run_dir)
+        runs.append(Run(run_dir, pe, seed, name, _read_curves(run_dir / "metrics.jsonl")))
+    _check_unique(runs)
+    return runs
+
+
+# --- smoothing and aggregation ----------------------------------------------------------------
+
+
+def ema(steps: np.ndarray, values: np.ndarray, decay: float, per: float = 1000) -> np.ndarray:
+    """Exponential moving average with ``decay`` per ``per`` iterations, for irregular steps:
+    ``ema[0] = values[0]``, ``ema[i] = d * ema[i-1] + (1 - d) * values[i]`` with
+    ``d = decay ** ((steps[i] - steps[i-1]) / per)``. ``decay=0`` returns the values."""
+    steps, values = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
+    if steps.ndim != 1 or steps.shape != values.shape:
+        raise ValueError(f"steps {steps.shape} and values {values.shape}: need equal 1-D shapes")
+    if not 0 <= decay < 1:
+        raise ValueError(f"decay must be in [0, 1), got {decay}")
+    if per <= 0:
+        raise ValueError(f"per must be positive, got {per}")
+    if np.any(np.diff(steps) <= 0):
+        raise ValueError("steps must be strictly increasing")
+    weights = decay ** (np.diff(steps) / per)
+    out = values.copy()
+    for i, d in enumerate(weights, start=1):
+        out[i] = d * out[i - 1] + (1 - d) * values[i]
+    return out
+
+
+def _describe(run: Run, steps: np.ndarray) -> str:
+    if steps.size == 0:
+        return f"{run.path} (no points)"
+    return f"{run.path} ({steps.size} steps, {steps[0]:g}-{steps[-1]:g})"
+
+
+def aggregate(
+    runs: Sequence[Run],
+    dataset: str,
+    metric: str = "l1",
+    decay: float = 0.95,
+    per: float = 1000,
+) -> dict[str, Aggregate]:
+    """Per PE (sorted by name): the seeds' EMA-smoothed curves of ``val/<dataset>/<metric>``
+    combined on the steps they all share. PEs without this curve in any run are left out.
+
+    Warns if the runs of a PE have different steps (the common ones are used); raises if they
+    share none, or if no run has the curve at all."""
+    key = f"val/{dataset}/{metric}"
+    empty = (np.zeros(0), np.zeros(0))
+    by_pe: dict[str, list[Run]] = {}
+    for run in sorted(runs, key=lambda r: (r.pe, r.seed)):
+        by_pe.setdefault(run.pe, []).append(run)
+    result = {}
+    for pe, group in by_pe.items():
+        curves = [run.curves.get(dataset, {}).get(metric, empty) for run in group]
+        if all(steps.size == 0 for steps, _ in curves):
+            continue
+        common = functools.reduce(np.intersect1d, [steps for steps, _ in curves])
+        described = "; ".join(_describe(r, s) for r, (s, _) in zip(group, curves, strict=True))
+        if common.size == 0:
+            raise ValueError(f"runs of PE {pe!r} share no steps of {key}: {described}")
+        if any(steps.size != common.size for steps, _ in curves):
+            warnings.warn(
+                f"runs of PE {pe!r} have different steps of {key}; using the {common.size} "
+                f"steps they share: {described}",
+                stacklevel=2,
+            )
+        smoothed = np.stack(
+            [ema(steps, values, decay, per)[np.isin(steps, common)] for steps, values in curves]
+        )
+        std = smoothed.std(axis=0, ddof=1) if len(group) > 1 else np.zeros(common.size)
+        result[pe] = Aggregate(common, smoothed.mean(axis=0), std, len(group))
+    if not result:
+        raise ValueError(
+            f"no validation rows for {key} in any of: {', '.join(str(r.path) for r in runs)}"
+        )
+    return result
+
+
+def validation_datasets(
+    runs: Sequence[Run], metric: str = "l1", datasets: Sequence[str] | None = None
+) -> list[str]:
+    """The datasets to show: ``datasets`` in its order (checked), else every dataset with
+    ``metric`` in some run, sorted. Raises naming a run that has no ``metric`` at all."""
+    if not runs:
+        raise ValueError("no runs")
+    for run in runs:
+        if not any(metric in metrics for metrics in run.curves.values()):
+            present = sorted({m for metrics in run.curves.values() for m in metrics})
+            raise ValueError(
+                f"{run.path}: no validation rows for metric {metric!r} (val/<dataset>/{metric}); "
+                f"its validation metrics: {', '.join(present) or 'none'}"
+            )
+    available = sorted(
+        {d for run in runs for d, metrics in run.curves.items() if metric in metrics}
+    )
+    if datasets is None:
+        return available
+    unknown = [d for d in datasets if d not in available]
+    if unknown:
+        raise ValueError(
+            f"no {metric!r} validation rows for {', '.join(unknown)}; "
+            f"available: {', '.join(available)}"
+        )
+    return list(datasets)
+
+
+def summary_table(
+    runs: Sequence[Run],
+    metric: str = "l1",
+    decay: float = 0.95,
+    per: float = 1000,
+    datasets: Sequence[str] | None = None,
+) -> str:
+    """A Markdown table: per PE and dataset, the last smoothed value, mean ± std over seeds,
+    with the number of seeds and the step."""
+    names = validation_datasets(runs, metric, datasets)
+    results = {d: aggregate(runs, d, metric, decay, per) for d in names}
+    lines = [
+        f"| PE | {' | '.join(names)} |",
+        "|" + " --- |" * (len(names) + 1),
+    ]
+    for pe in sorted({run.pe for run in runs}):
+        cells = []
+        for name in names:
+            agg = results[name].get(pe)
+            cells.append(
+                "–"
+                if agg is None
+                else f"{agg.mean[-1]:.4f} ± {agg.std[-1]:.4f} "
+                f"(n={agg.n_seeds}, step {agg.steps[-1]:g})"
+            )
+        lines.append(f"| {pe} | {' | '.join(cells)} |")
+    return "\n".join(lines)
+
+
+# --- the figure -------------------------------------------------------------------------------
+
+
+def _output_paths(out: str | Path) -> list[Path]:
+    """``out.png`` and ``out.pdf`` (a ``.png``/``.pdf`` suffix on ``out`` is dropped)."""
+    base = Path(out)
+    if base.suffix.lower() in (".png", ".pdf"):
+        base = base.with_suffix("")
+    return [base.with_name(base.name + suffix) for suffix in (".png", ".pdf")]
+
+
+def plot_pe_curves(
+    runs: Sequence[Run | str | Path],
+    out: str | Path = "figures/pe_curves",
+    metric: str = "l1",
+    ema: float = 0.95,
+    ema_per: float = 1000,
+    datasets: Sequence[str] | None = None,
+) -> list[Path]:
+    """One panel per validation dataset, one line per PE (mean over seeds of the EMA-smoothed
+    curves, ±1 std shaded when there are several seeds); ``runs`` are :class:`Run` objects or
+    paths for :func:`load_runs`. Writes and returns ``out.png`` (150 dpi) and ``out.pdf``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import EngFormatter
+
+    loaded = [r for r in runs if isinstance(r, Run)]
+    loaded += load_runs([r for r in runs if not isinstance(r, Run)])
+    _check_unique(loaded)
+    names = validation_datasets(loaded, metric, datasets)
+    colours = {pe: f"C{i % 10}" for i, pe in enumerate(sorted({r.pe for r in loaded}))}
+    fig = Figure(figsize=(4.2 * len(names) + 1.6, 3.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(names), squeeze=False)[0]
+    for ax, name in zip(axes, names, strict=True):
+        for pe, agg in aggregate(loaded, name, metric, ema, ema_per).items():
+            ax.plot(agg.steps, agg.mean, color=colours[pe], linewidth=1.6)
+            if agg.n_seeds > 1:
+                low, high = agg.mean - agg.std, agg.mean + agg.std
+                ax.fill_between(agg.steps, low, high, color=colours[pe], alpha=0.2, linewidth=0)
+        ax.set(title=name, xlabel="iteration")
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel(f"validation {METRIC_LABELS.get(metric, metric)}")
+    handles = [Line2D([], [], color=c, linewidth=1.6) for c in colours.values()]
+    fig.legend(handles, list(colours), loc="outside right upper", title="PE")
+    paths = _output_paths(out)
+    paths[0].parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(paths[0], dpi=150)
+    fig.savefig(paths[1])
+    return paths
+
+
+__all__ = [
+    "METRIC_LABELS",
+    "Aggregate",
+    "Run",
+    "aggregate",
+    "ema",
+    "load_runs",
+    "plot_pe_curves",
+    "summary_table",
+    "validation_datasets",
+]
