@@ -151,3 +151,19 @@ def test_column_major_intrinsics():
     np.testing.assert_array_equal(cv.from_column_major_intrinsics(k.T.ravel()), k)
     with pytest.raises(ValueError, match="9 numbers"):
         cv.from_column_major_intrinsics([1, 2, 3])
+
+
+@pytest.mark.parametrize("up", [None, np.array([0.0, -1.0, 0.0])])
+def test_look_at_centres_the_target_and_keeps_up_up(up):
+    center, target = np.array([3.0, -1.0, 0.5]), np.array([0.2, 0.4, -0.3])
+    extrinsics = cv.look_at(center, target, up)
+    world_up = np.array([0.0, 0.0, 1.0]) if up is None else up
+    camera = extrinsics[:3, :3] @ target + extrinsics[:3, 3]
+    assert np.allclose(camera[:2], 0) and camera[2] == pytest.approx(
+        np.linalg.norm(target - center)
+    )
+    assert np.allclose(extrinsics[:3, :3] @ extrinsics[:3, :3].T, np.eye(3))
+    assert np.linalg.det(extrinsics[:3, :3]) == pytest.approx(1.0)
+    assert (extrinsics[:3, :3] @ world_up)[1] < 0  # image +y is down
+    looking_up = cv.look_at(np.zeros(3), np.array([0.0, 0.0, 2.0]))  # along up: still rigid
+    assert np.allclose(looking_up[:3, :3] @ looking_up[:3, :3].T, np.eye(3))

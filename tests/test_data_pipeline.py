@@ -9,9 +9,10 @@ from conftest import reprojection
 
 from mvdepth.data import build_dataset
 from mvdepth.data.sampling import sample_overlap, sample_random, sample_window
-from mvdepth.data.synthetic import TRAJECTORIES, SyntheticDataset, SyntheticScene, look_at
+from mvdepth.data.synthetic import TRAJECTORIES, SyntheticDataset, SyntheticScene
 from mvdepth.data.transforms import ColorJitter, View, crop_and_resize, target_shape
 from mvdepth.geometry import camera_centers, depth_to_world_points, project
+from mvdepth.geometry.conventions import look_at
 
 
 @pytest.mark.parametrize("trajectory", TRAJECTORIES)

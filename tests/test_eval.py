@@ -112,12 +112,16 @@ def test_eval_reproduces_validation_and_resumes(trained_run, tmp_path, monkeypat
     assert "checkpoint-00000002.pt" in capsys.readouterr().out
     # Other settings are new rows, not mixed with the old ones.
     monkeypatch.undo()
-    eval_cli.main([str(run_dir / "model.safetensors"), "--out", str(out), "--alignment", "median"])
+    eval_cli.main([
+        str(run_dir / "model.safetensors"), "--out", str(out), "--alignment", "median",
+        "--items", "2",
+    ])  # fmt: skip
     median = [
         r
         for r in read_jsonl(out / "results.jsonl")
         if r.get("settings", {}).get("alignment") == "median" and "dataset" in r
     ]
+    assert all(r["samples"] == 2 for r in median)
     assert (
         len(median) == 2
         and json.loads((out / "results.json").read_text())[0]["settings"]["alignment"] == "median"

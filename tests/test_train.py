@@ -124,6 +124,9 @@ def test_atomic_save_keeps_last_k_and_survives_a_crash(tmp_path, monkeypatch):
     assert resolve_resume("auto", tmp_path).name == "checkpoint-00000004.pt"
     assert torch.load(resolve_resume("auto", tmp_path), weights_only=False)["step"] == 4
     assert not list(tmp_path.glob("*.tmp"))
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "checkpoint-00000004.pt").stat().st_mode & 0o777 == 0o666 & ~umask
     assert (
         resolve_resume(None, tmp_path) is None and resolve_resume("auto", tmp_path / "new") is None
     )

@@ -17,7 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mvdepth.data.synthetic import SyntheticScene, look_at
+from mvdepth.data.synthetic import SyntheticScene
+from mvdepth.geometry.conventions import look_at
 
 
 @dataclass

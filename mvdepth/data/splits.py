@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mvdepth.data.base import MultiViewDataset
-from mvdepth.data.index import _atomic_write_text
+from mvdepth.utils.io import write_text_atomic
 
 
 def sample_split(
@@ -69,4 +69,4 @@ def write_split(content: dict, path: str | Path) -> None:
     lines = ",\n".join("    " + json.dumps(s) for s in content["scenes"])
     text = json.dumps(head, indent=2)[:-2] + ',\n  "scenes": [\n' + lines + "\n  ]\n}\n"
     json.loads(text)  # the hand-made layout must stay valid JSON
-    _atomic_write_text(Path(path), text)
+    write_text_atomic(path, text)

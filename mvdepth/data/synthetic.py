@@ -28,28 +28,12 @@ from torch.utils.data import Dataset
 
 from mvdepth.data.transforms import resolve_item_key
 from mvdepth.geometry import normalize_scene
+from mvdepth.geometry.conventions import look_at
 
 Trajectory = Literal["orbit", "pan", "dolly", "truck", "random", "mixed"]
 TRAJECTORIES = ("orbit", "pan", "dolly", "truck", "random")
-_UP = np.array([0.0, 0.0, 1.0])
 _LIGHT = (np.array([0.4, -0.3, 0.85]) / np.linalg.norm([0.4, -0.3, 0.85])).astype(np.float32)
 _ROOM = 6.0  # half size of the room: every ray hits something
-
-
-def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """World-to-camera ``(4, 4)`` (OpenCV axes) of a camera at ``center`` looking at ``target``."""
-    forward = target - center
-    forward = forward / np.linalg.norm(forward)
-    right = np.cross(forward, _UP)
-    if np.linalg.norm(right) < 1e-6:  # looking straight up or down
-        right = np.cross(forward, np.array([1.0, 0.0, 0.0]))
-    right = right / np.linalg.norm(right)
-    down = np.cross(forward, right)
-    rotation = np.stack([right, down, forward])
-    extrinsics = np.eye(4)
-    extrinsics[:3, :3] = rotation
-    extrinsics[:3, 3] = -rotation @ center
-    return extrinsics
 
 
 def trajectory_cameras(
@@ -264,13 +248,21 @@ class SyntheticDataset(Dataset):
     def __len__(self) -> int:
         return self.length
 
-    def __getitem__(self, key) -> dict:
-        """``key``: an index, or ``(index, num_views, aspect, nonce)`` from the batch sampler."""
+    def _draw_scene(self, key):
         index, num_views, size, rng = resolve_item_key(
             key, self.seed, self.num_views, self.image_size, self.length
         )
         mode = self.modes[rng.integers(len(self.modes))] if len(self.modes) > 1 else self.modes[0]
-        scene = SyntheticScene(rng, self.num_primitives)
+        return index, num_views, size, rng, mode, SyntheticScene(rng, self.num_primitives)
+
+    def scene(self, key) -> SyntheticScene:
+        """The geometry behind item ``key``, in the world frame its cameras were drawn in (to
+        check exported clouds against the true surfaces: ``scene.raycaster``)."""
+        return self._draw_scene(key)[-1]
+
+    def __getitem__(self, key) -> dict:
+        """``key``: an index, or ``(index, num_views, aspect, nonce)`` from the batch sampler."""
+        index, num_views, size, rng, mode, scene = self._draw_scene(key)
         height, width = size
         focal = 0.5 * width / np.tan(np.deg2rad(rng.uniform(*self.fov_degrees)) / 2)
         intrinsics = np.array(

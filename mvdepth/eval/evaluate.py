@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from mvdepth.data import build_dataset, collate_views
 from mvdepth.eval.metrics import METRICS, Alignment, MetricMeans, depth_metrics
-from mvdepth.utils.io import append_jsonl, read_jsonl
+from mvdepth.utils.io import append_jsonl, read_jsonl, write_text_atomic
 
 UNITS = ("normalised", "dataset")
 """``normalised``: the camera-normalised scale the model predicts at (the paper's figure);
@@ -205,19 +205,13 @@ def markdown_tables(rows: list[dict]) -> str:
     return "\n".join(parts)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
 def write_tables(rows: list[dict], out: Path) -> None:
     """``results.md``, ``results.csv`` and ``results.json`` in ``out`` (each written atomically)."""
     rows = sorted(rows, key=lambda r: (r["dataset"], r["units"], r["step"] or 0, r["checkpoint"]))
-    _write_atomic(out / "results.md", markdown_tables(rows))
+    write_text_atomic(out / "results.md", markdown_tables(rows))
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=COLUMNS, extrasaction="ignore")
     writer.writeheader()
     writer.writerows(rows)
-    _write_atomic(out / "results.csv", buffer.getvalue())
-    _write_atomic(out / "results.json", json.dumps(rows, indent=1) + "\n")
+    write_text_atomic(out / "results.csv", buffer.getvalue())
+    write_text_atomic(out / "results.json", json.dumps(rows, indent=1) + "\n")

@@ -34,6 +34,22 @@ def rigid(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     return out
 
 
+def look_at(center: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
+    """World-to-camera ``(4, 4)`` (OpenCV axes) of a camera at ``center`` looking at ``target``
+    with the world's ``up`` (default ``+z``) pointing up in the image (image ``+y`` is down)."""
+    up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, dtype=np.float64)
+    forward = target - center
+    forward = forward / np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    if np.linalg.norm(right) < 1e-6:  # looking straight along ``up``: any right will do
+        right = np.cross(forward, np.array([1.0, 0.0, 0.0]))
+        if np.linalg.norm(right) < 1e-6:
+            right = np.cross(forward, np.array([0.0, 1.0, 0.0]))
+    right = right / np.linalg.norm(right)
+    rotation = np.stack([right, np.cross(forward, right), forward])
+    return rigid(rotation, -rotation @ center)
+
+
 def pinhole(fx, fy, cx, cy) -> np.ndarray:
     """``(..., 3, 3)`` pixel intrinsics from focal lengths and principal point (broadcast)."""
     fx, fy, cx, cy = np.broadcast_arrays(

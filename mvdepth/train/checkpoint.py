@@ -8,15 +8,15 @@ checkpoints intact and never a truncated one under a checkpoint name.
 
 from __future__ import annotations
 
-import os
 import random
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+
+from mvdepth.utils.io import atomic_path
 
 _NAME = re.compile(r"checkpoint-(\d+)\.pt$")
 
@@ -26,15 +26,8 @@ def save_checkpoint(state: dict, folder: str | Path, step: int, keep: int = 3) -
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"checkpoint-{step:08d}.pt"
-    with tempfile.NamedTemporaryFile(
-        dir=folder, prefix=".checkpoint-", suffix=".tmp", delete=False
-    ) as f:
-        tmp = Path(f.name)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(state, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     for old in list_checkpoints(folder)[:-keep] if keep > 0 else []:
         old.unlink(missing_ok=True)
     return path

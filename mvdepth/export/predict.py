@@ -1,0 +1,208 @@
+"""Posed multi-view depth on your own images (``mvdepth-predict``).
+
+Images plus known cameras (COLMAP, nerfstudio or mvdepth's JSON, see
+:mod:`mvdepth.export.cameras`) -> per-view depth at the original resolution, in the units of the
+given cameras, its confidence, and a fused point cloud in the cameras' world frame.
+
+The model sees the scene as it was trained: all views resized to one shape of width ``width``
+(VGGT: 518) and a height that is a multiple of 14, each view's intrinsics rescaled exactly
+(:func:`mvdepth.geometry.resize_intrinsics`, so an aspect change of a few pixels is absorbed by
+``fx != fy``), and the cameras normalised (:func:`mvdepth.geometry.normalize_scene`). Its depth
+is scaled back to the input's units and resized to each image's own size bilinearly (z-depth
+does not change under image resizing).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from mvdepth.data.readers import read_rgb
+from mvdepth.data.transforms import View, resize, target_shape
+from mvdepth.export.cameras import PosedImage, read_cameras
+from mvdepth.export.pointcloud import (
+    cloud_from_depth,
+    export_cloud,
+    filter_confidence,
+    merge_clouds,
+)
+from mvdepth.geometry import normalize_scene
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+
+
+class PredictInputError(ValueError):
+    """Images and cameras do not fit together."""
+
+
+@dataclass
+class PosedView:
+    """An image ``(H, W, 3)`` uint8 RGB with its camera (see :class:`PosedImage`)."""
+
+    name: str
+    image: np.ndarray
+    extrinsics: np.ndarray
+    intrinsics: np.ndarray
+
+
+def load_posed_views(cameras: str | Path, images: str | Path) -> list[PosedView]:
+    """Pair every image file under ``images`` with its camera from ``cameras``.
+
+    Raises :class:`PredictInputError` naming the files for an image without a camera, a camera
+    without an image, or an image whose size is not its camera's.
+    """
+    images = Path(images)
+    if not images.is_dir():
+        raise PredictInputError(f"images folder {images} does not exist")
+    posed = {p.name: p for p in read_cameras(cameras)}
+    files = {
+        f.relative_to(images).as_posix(): f
+        for f in sorted(images.rglob("*"))
+        if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file()
+    }
+    without_camera = sorted(set(files) - set(posed))
+    if without_camera:
+        raise PredictInputError(
+            f"{len(without_camera)} image(s) in {images} have no camera in {cameras}: "
+            f"{without_camera[:5]}"
+        )
+    without_image = sorted(set(posed) - set(files))
+    if without_image:
+        raise PredictInputError(
+            f"{len(without_image)} camera(s) in {cameras} have no image in {images}: "
+            f"{without_image[:5]}"
+        )
+    views = []
+    for name in sorted(posed):
+        camera: PosedImage = posed[name]
+        image = read_rgb(files[name])
+        if image.shape[:2] != tuple(camera.size):
+            raise PredictInputError(
+                f"{files[name]} is {image.shape[1]}x{image.shape[0]} but its camera in {cameras} "
+                f"is for {camera.size[1]}x{camera.size[0]}"
+            )
+        views.append(PosedView(name, image, camera.extrinsics, camera.intrinsics))
+    if not views:
+        raise PredictInputError(f"no images found in {images}")
+    return views
+
+
+@dataclass
+class Prediction:
+    """Per view (sorted by name) at its original resolution: ``depth`` and ``confidence``
+    ``(H, W)`` float32, depth in the units of the input cameras, and the input ``views``."""
+
+    names: list[str]
+    depth: list[np.ndarray]
+    confidence: list[np.ndarray]
+    views: list[PosedView]
+
+
+@torch.no_grad()
+def predict_depth(
+    model: torch.nn.Module, views: list[PosedView], *, width: int = 518, device="cpu"
+) -> Prediction:
+    """Run ``model`` on all ``views`` at once (see the module docstring)."""
+    if len(views) < 1:
+        raise PredictInputError("predict_depth needs at least one view")
+    first = views[0].image.shape
+    size = target_shape(first[0] / first[1], width)
+    resized = [
+        resize(View(v.image, np.zeros(v.image.shape[:2], np.float32), v.intrinsics), size)
+        for v in views
+    ]
+    images = torch.from_numpy(np.stack([r.image for r in resized])).permute(0, 3, 1, 2)
+    images = images.float().div(255)[None].to(device)
+    intrinsics = torch.from_numpy(np.stack([r.intrinsics for r in resized]))
+    extrinsics = torch.from_numpy(np.stack([v.extrinsics for v in views]))
+    try:
+        normalized = normalize_scene(extrinsics)
+    except ValueError as error:
+        raise PredictInputError(
+            "the camera centres coincide (a pure rotation or a single view): the scene scale "
+            "the model predicts at is undefined without depth"
+        ) from error
+    out = model(
+        images, normalized.extrinsics[None].float().to(device), intrinsics[None].float().to(device)
+    )
+    depth = out["depth"][0].float() / normalized.scale.float().to(device)
+    confidence = out["depth_conf"][0].float()
+    depths, confidences = [], []
+    for i, view in enumerate(views):
+        shape = view.image.shape[:2]
+        depths.append(_resize_map(depth[i], shape))
+        confidences.append(_resize_map(confidence[i], shape))
+    return Prediction([v.name for v in views], depths, confidences, views)
+
+
+def _resize_map(values: Tensor, shape: tuple[int, int]) -> np.ndarray:
+    """Bilinear, pixel centres aligned as in :func:`mvdepth.geometry.resize_intrinsics`."""
+    resized = F.interpolate(values[None, None], size=shape, mode="bilinear", align_corners=False)
+    return resized[0, 0].cpu().numpy().astype(np.float32)
+
+
+def colorize_depth(depth: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` uint8 RGB: inverse depth between its 2nd and 98th percentile, turbo."""
+    valid = np.isfinite(depth) & (depth > 0)
+    inverse = np.zeros_like(depth)
+    inverse[valid] = 1.0 / depth[valid]
+    if valid.any():
+        low, high = np.percentile(inverse[valid], [2, 98])
+        inverse = np.clip((inverse - low) / max(high - low, 1e-12), 0, 1)
+    colored = cv2.applyColorMap((inverse * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    colored[~valid] = 0
+    return colored[..., ::-1]
+
+
+def write_prediction(
+    prediction: Prediction,
+    out: str | Path,
+    *,
+    confidence_percentile: float | None = 30.0,
+    voxel_size: float | None = None,
+) -> dict[str, Path]:
+    """``out/depth/<name>.npy`` (float32, input units) and ``.png`` (colourised),
+    ``out/confidence/<name>.npy``, and ``out/cloud.{ply,glb}`` + ``out/cloud_preview.png``
+    (points below the ``confidence_percentile`` of their confidences dropped)."""
+    out = Path(out)
+    for name, depth, confidence in tqdm(
+        list(zip(prediction.names, prediction.depth, prediction.confidence, strict=True)),
+        desc="writing",
+        unit="view",
+        disable=len(prediction.names) < 8,
+    ):
+        stem = Path(name).with_suffix("")
+        for folder, array in (("depth", depth), ("confidence", confidence)):
+            path = out / folder / f"{stem}.npy"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.save(path, array)
+        cv2.imwrite(str(out / "depth" / f"{stem}.png"), colorize_depth(depth)[..., ::-1])
+    views = prediction.views
+    clouds = []
+    # Views may differ in size: unproject each at its own resolution, then merge.
+    for view, depth, confidence in zip(views, prediction.depth, prediction.confidence, strict=True):
+        image = torch.from_numpy(view.image).permute(2, 0, 1).float().div(255)
+        clouds.append(
+            cloud_from_depth(
+                torch.from_numpy(depth)[None],
+                torch.from_numpy(view.extrinsics)[None],
+                torch.from_numpy(view.intrinsics)[None],
+                image[None],
+                confidence=torch.from_numpy(confidence)[None],
+            )  # fmt: skip
+        )
+    cloud = merge_clouds(clouds)
+    if confidence_percentile is not None:
+        cloud = filter_confidence(cloud, confidence_percentile)
+    return export_cloud(
+        cloud, out, extrinsics=torch.from_numpy(np.stack([v.extrinsics for v in views])),
+        intrinsics=torch.from_numpy(np.stack([v.intrinsics for v in views])),
+        image_sizes=[v.image.shape[:2] for v in views], voxel_size=voxel_size,
+    )  # fmt: skip

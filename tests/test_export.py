@@ -1,0 +1,243 @@
+"""Point-cloud export and mvdepth-predict: clouds land on the true surfaces, files are whole."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+import torch
+import trimesh
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from mvdepth.config import CONFIG_DIR
+from mvdepth.data.synthetic import SyntheticDataset
+from mvdepth.data.transforms import target_shape
+from mvdepth.export import (
+    EmptyCloudError,
+    PointCloud,
+    PredictInputError,
+    cloud_from_depth,
+    export_cloud,
+    filter_confidence,
+    load_posed_views,
+    predict_depth,
+    sample_cloud,
+    write_prediction,
+)
+from mvdepth.export import cli as predict_cli
+from mvdepth.geometry import denormalize_extrinsics, normalize_scene
+from mvdepth.geometry.conventions import matrix_to_quaternion
+from mvdepth.train.checkpoint import seeded_model
+from mvdepth.utils.io import save_safetensors_atomic
+
+SIZE = (84, 112)
+ROOT = Path(__file__).parents[1]
+
+
+def surface_distance(scene, points: np.ndarray) -> np.ndarray:
+    query = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
+    return scene.raycaster.compute_distance(query).numpy()
+
+
+@pytest.fixture(scope="module")
+def posed_scene(tmp_path_factory):
+    """A synthetic scene written as images + a COLMAP text model in its own world frame."""
+    root = tmp_path_factory.mktemp("posed")
+    dataset = SyntheticDataset(3, SIZE, seed=4, trajectory="orbit", length=1)
+    item = dataset[0]
+    world = denormalize_extrinsics(
+        item["extrinsics"].double(), item["reference_extrinsics"], item["scale"]
+    )
+    (root / "images").mkdir()
+    (root / "sparse").mkdir()
+    cameras, images = [], []
+    for i in range(3):
+        rgb = (item["images"][i].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        cv2.imwrite(str(root / "images" / f"view_{i}.png"), rgb[..., ::-1])
+        fx, fy = item["intrinsics"][i, 0, 0].item(), item["intrinsics"][i, 1, 1].item()
+        cx, cy = item["intrinsics"][i, 0, 2].item(), item["intrinsics"][i, 1, 2].item()
+        # COLMAP puts the top-left pixel centre at (0.5, 0.5).
+        cameras.append(f"{i + 1} PINHOLE {SIZE[1]} {SIZE[0]} {fx} {fy} {cx + 0.5} {cy + 0.5}")
+        q = matrix_to_quaternion(world[i, :3, :3].numpy())[0]
+        t = world[i, :3, 3].numpy()
+        images.append(
+            f"{i + 1} {' '.join(map(str, q))} {' '.join(map(str, t))} {i + 1} view_{i}.png\n"
+        )
+    (root / "sparse" / "cameras.txt").write_text("# cameras\n" + "\n".join(cameras) + "\n")
+    (root / "sparse" / "images.txt").write_text("# images\n" + "\n".join(images))
+    return root, dataset, item, world
+
+
+def test_ground_truth_cloud_lies_on_the_scene_surfaces(posed_scene, tmp_path):
+    _, dataset, item, world = posed_scene
+    scene = dataset.scene(0)
+    cloud = sample_cloud(item)
+    assert len(cloud) == int(item["valid"].sum())
+    distance = surface_distance(scene, cloud.points)
+    assert distance.max() < 2e-3, distance.max()
+    # The normalised frame is not the world frame: there the points are off the surfaces.
+    normalised = cloud_from_depth(
+        item["depths"], item["extrinsics"], item["intrinsics"], item["images"]
+    )
+    assert np.median(surface_distance(scene, normalised.points)) > 0.05
+    paths = export_cloud(
+        cloud, tmp_path, extrinsics=world, intrinsics=item["intrinsics"], image_sizes=[SIZE] * 3
+    )
+    ply = trimesh.load(paths["ply"])
+    assert len(ply.vertices) == len(cloud) and np.allclose(ply.vertices, cloud.points, atol=1e-5)
+    assert (np.asarray(ply.colors)[:, :3] == cloud.colors).all()
+    glb = trimesh.load(paths["glb"])
+    kinds = sorted(type(g).__name__ for g in glb.geometry.values())
+    assert kinds == ["Path3D"] * 3 + ["PointCloud"]
+    frustum = glb.geometry["camera_000"]
+    apex = -world[0, :3, :3].T.numpy() @ world[0, :3, 3].numpy()
+    assert np.abs(frustum.vertices - apex).sum(axis=1).min() < 1e-4  # drawn from the centre
+    preview = cv2.imread(str(paths["preview"]))
+    assert preview.shape == (360, 964, 3) and (preview < 250).any(axis=2).mean() > 0.2
+    down = export_cloud(cloud, tmp_path / "voxel", voxel_size=0.2)
+    assert 0 < len(trimesh.load(down["ply"]).vertices) < len(cloud) / 4
+
+
+class Oracle(torch.nn.Module):
+    """Renders the true depth for the cameras it is given (normalised in, normalised out)."""
+
+    def __init__(self, scene, world, scale):
+        super().__init__()
+        self.scene, self.world, self.scale = scene, world, scale
+        self.calls = []
+
+    def forward(self, images, extrinsics, intrinsics):
+        size = tuple(images.shape[-2:])
+        self.calls.append(size)
+        cameras = denormalize_extrinsics(extrinsics[0].double(), self.world[0], self.scale)
+        depth = [
+            self.scene.render(e.numpy(), k.double().numpy(), size)[1]
+            for e, k in zip(cameras, intrinsics[0], strict=True)
+        ]
+        depth = torch.from_numpy(np.stack(depth))[None] / self.scale
+        return {"depth": depth, "depth_conf": torch.ones_like(depth)}
+
+
+def test_predicted_cloud_is_back_in_the_input_world(posed_scene, tmp_path):
+    """An oracle model at a lower resolution: resizing, K, normalisation and the COLMAP
+    conventions must all be right for the cloud to land on the surfaces."""
+    root, dataset, item, world = posed_scene
+    views = load_posed_views(root / "sparse", root / "images")
+    assert [v.name for v in views] == ["view_0.png", "view_1.png", "view_2.png"]
+    np.testing.assert_allclose(views[1].extrinsics, world[1].numpy(), atol=1e-6)
+    scale = float(1 / normalize_scene(world).scale)
+    oracle = Oracle(dataset.scene(0), world, scale)
+    prediction = predict_depth(oracle, views, width=56)
+    assert oracle.calls == [target_shape(SIZE[0] / SIZE[1], 56)]
+    assert prediction.depth[0].shape == SIZE and prediction.depth[0].dtype == np.float32
+    paths = write_prediction(prediction, tmp_path, confidence_percentile=0)
+    cloud = trimesh.load(paths["ply"]).vertices
+    distance = surface_distance(dataset.scene(0), cloud)
+    # Bilinear upsampling blends depths across occlusion edges; the rest lies on the surfaces.
+    assert np.median(distance) < 5e-3 and np.percentile(distance, 80) < 0.03, np.percentile(
+        distance, [50, 80]
+    )
+    depth = np.load(tmp_path / "depth" / "view_0.npy")
+    truth = item["depths"][0].numpy() * item["scale"]
+    assert np.median(np.abs(depth - truth) / truth) < 0.01
+    assert (tmp_path / "depth" / "view_0.png").is_file() and (
+        tmp_path / "confidence" / "view_2.npy"
+    ).is_file()
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("tiny")
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose(
+            "train",
+            overrides=[
+                "experiment=demo",
+                "model.backbone.embed_dim=32",
+                "model.aggregator.embed_dim=32",
+            ],
+        )
+    model = seeded_model(cfg)
+    save_safetensors_atomic(model.state_dict(), run_dir / "model.safetensors")
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    return run_dir
+
+
+def test_predict_command_on_a_colmap_model(posed_scene, tiny_run, tmp_path):
+    root = posed_scene[0]
+    out = tmp_path / "pred"
+    predict_cli.main([
+        str(tiny_run), "--images", str(root / "images"), "--cameras", str(root / "sparse"),
+        "--out", str(out), "--width", "56", "--confidence-percentile", "50",
+    ])  # fmt: skip
+    depth = np.load(out / "depth" / "view_1.npy")
+    assert depth.shape == SIZE and depth.dtype == np.float32 and (depth > 0).all()
+    colored = cv2.imread(str(out / "depth" / "view_1.png"))
+    assert colored.shape == (*SIZE, 3)
+    points = trimesh.load(out / "cloud.ply").vertices
+    assert abs(len(points) - 3 * SIZE[0] * SIZE[1] / 2) <= 3 * SIZE[0] * SIZE[1] * 0.02
+    assert len(trimesh.load(out / "cloud.glb").geometry) == 4
+    assert (out / "cloud_preview.png").stat().st_size > 5_000
+
+
+def test_bad_inputs(posed_scene, tiny_run, tmp_path):
+    root = posed_scene[0]
+    images = tmp_path / "images"
+    images.mkdir()
+    for name in ("view_0.png", "view_1.png", "view_2.png", "extra.png"):
+        (images / name).write_bytes((root / "images" / "view_0.png").read_bytes())
+    with pytest.raises(PredictInputError, match="have no camera.*extra.png"):
+        load_posed_views(root / "sparse", images)
+    (images / "extra.png").unlink()
+    (images / "view_2.png").unlink()
+    with pytest.raises(PredictInputError, match="have no image.*view_2.png"):
+        load_posed_views(root / "sparse", images)
+    small = cv2.resize(cv2.imread(str(root / "images" / "view_0.png")), (56, 42))
+    cv2.imwrite(str(images / "view_2.png"), small)
+    with pytest.raises(PredictInputError, match="view_2.png is 56x42 but its camera"):
+        load_posed_views(root / "sparse", images)
+    fisheye = tmp_path / "fisheye"
+    fisheye.mkdir()
+    (fisheye / "images.txt").write_text((root / "sparse" / "images.txt").read_text())
+    (fisheye / "cameras.txt").write_text(
+        "\n".join(f"{i} OPENCV_FISHEYE 112 84 50 50 56 42 0.1 0 0 0" for i in (1, 2, 3)) + "\n"
+    )
+    with pytest.raises(SystemExit, match="fisheye"):
+        predict_cli.main(
+            [
+                str(tiny_run),
+                "--images",
+                str(root / "images"),
+                "--cameras",
+                str(fisheye),
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+    views = load_posed_views(root / "sparse", root / "images")
+    for view in views:
+        view.extrinsics = views[0].extrinsics
+    with pytest.raises(PredictInputError, match="coincide"):
+        predict_depth(torch.nn.Identity(), views)
+    cloud = PointCloud(
+        np.zeros((3, 3), np.float32), np.zeros((3, 3), np.uint8), np.full(3, np.nan, np.float32)
+    )
+    with pytest.raises(EmptyCloudError, match="empty"):
+        filter_confidence(cloud, 30)
+    with pytest.raises(EmptyCloudError, match="empty"):
+        export_cloud(cloud.subset(np.zeros(3, bool)), tmp_path / "none")
+
+
+def test_export_sample_tool(tmp_path):
+    command = [
+        sys.executable, str(ROOT / "tools" / "export_sample.py"), "--dataset", "synthetic",
+        "--views", "2", "--size", "28", "42", "--out", str(tmp_path),
+    ]  # fmt: skip
+    out = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert len(trimesh.load(tmp_path / "synthetic-0.ply").vertices) == 2 * 28 * 42
+    assert (tmp_path / "synthetic-0_preview.png").is_file() and "synthetic-" in out.stdout
