@@ -9,7 +9,7 @@ from hydra import compose, initialize_config_dir
 
 from mvdepth.config import CONFIG_DIR
 from mvdepth.eval import cli as eval_cli
-from mvdepth.eval.metrics import MetricMeans, alignment_scale, depth_metrics
+from mvdepth.eval.metrics import METRICS, MetricMeans, alignment_scale, depth_metrics
 from mvdepth.train.trainer import Trainer
 from mvdepth.utils.io import read_jsonl
 
@@ -100,6 +100,12 @@ def test_eval_reproduces_validation_and_resumes(trained_run, tmp_path, monkeypat
     assert "### synthetic (normalised scale)" in table and "checkpoint-00000004.pt" in table
     assert (out / "results.csv").read_text().splitlines()[0].startswith("checkpoint,step,pe")
     assert len(json.loads((out / "results.json").read_text())) == 6
+    # Deterministic: the same model evaluated afresh gives the same numbers.
+    again = tmp_path / "again"
+    eval_cli.main([str(run_dir / "model.safetensors"), "--out", str(again)])
+    fresh = {r["units"]: r for r in read_jsonl(again / "results.jsonl") if "dataset" in r}
+    for r in weights:
+        assert all(fresh[r["units"]][m] == r[m] for m in METRICS)
     # Resume: nothing is recomputed, even after a kill left a torn line behind.
     with open(out / "results.jsonl", "a") as f:
         f.write('{"checkpoint": "x", "dat')
