@@ -12,26 +12,33 @@ def run(script: str, *args: str) -> str:
     return subprocess.run(command, capture_output=True, text=True, check=True).stdout
 
 
-def test_bench_pe_smoke(tmp_path):
-    out = tmp_path / "pe.md"
-    text = run("bench_pe.py", "--frames", "2", "--grid", "2", "3", "--heads", "2", "--repeats", "1",
-               "--output", str(out))  # fmt: skip
-    rows = [line for line in text.splitlines() if line.startswith("| ") and "method" not in line]
-    assert {row.split("|")[1].strip() for row in rows} == {
+def test_benchmark_suite_writes_json_and_tables(tmp_path):
+    import json
+
+    text = run(
+        "benchmark.py", "--out", str(tmp_path), "--repeats", "1",
+        "--frames", "1", "2", "--pes", "rope", "prope", "--image-size", "28", "42",
+        "--attention-frames", "2", "--grid", "2", "3", "--heads", "2",
+        "--datasets", "synthetic", "megasynth", "--items", "1", "--views", "2",
+        "--view-size", "28", "56",
+    )  # fmt: skip
+    model = json.loads((tmp_path / "model.json").read_text())
+    assert model["machine"]["torch"] and "tools/benchmark.py" in model["command"]
+    assert [(r["pe"], r["frames"]) for r in model["rows"]] == [
+        ("rope", 1), ("prope", 1), ("rope", 2), ("prope", 2),
+    ]  # fmt: skip
+    for row in model["rows"]:
+        assert row["tokens"] == row["frames"] * (5 + 2 * 3)
+        assert row["inference_s"] > 0 and row["train_peak_mib"] > row["inference_peak_mib"] > 0
+    attention = json.loads((tmp_path / "attention.json").read_text())
+    assert {r["method"] for r in attention["rows"]} == {
         "sdpa", "none", "rope", "gta", "prope", "dppe_tadd", "dppe_dual",
     }  # fmt: skip
-    assert out.read_text().strip() == text.strip()
-
-
-def test_bench_model_smoke():
-    text = run("bench_model.py", "--model", "tiny", "--frames", "1", "2", "--pes", "rope", "prope",
-               "--image-size", "28", "42", "--repeats", "1")  # fmt: skip
-    rows = [
-        line
-        for line in text.splitlines()
-        if line.startswith("| rope") or line.startswith("| prope")
-    ]
-    assert len(rows) == 4
+    data = json.loads((tmp_path / "data.json").read_text())
+    assert [r["dataset"] for r in data["rows"]] == ["synthetic", "megasynth"]
+    for suite in ("model", "attention", "data"):
+        table = (tmp_path / f"{suite}.md").read_text()
+        assert table.startswith(f"## {suite}") and table.strip() in text
 
 
 def test_data_tools_index_splits_and_bench(tmp_path):
@@ -60,9 +67,6 @@ def test_data_tools_index_splits_and_bench(tmp_path):
     assert [val[i]["frames"] for i in range(2)] == [s["frames"] for s in content["scenes"]]
     train = build_dataset("megasynth", tmp_path / "m", "train", **common)
     assert len(train) == 2 and not set(train.index.scenes) & set(val.index.scenes)
-    text = run("bench_data.py", "--datasets", "synthetic", "megasynth", "--items", "1",
-               "--views", "2", "--size", "28", "56")  # fmt: skip
-    assert "| synthetic |" in text and "| megasynth |" in text
 
 
 def test_arkitscenes_official_validation_split_is_shipped():

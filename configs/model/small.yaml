@@ -14,6 +14,7 @@ aggregator:
   aa_block_size: 1
   pe_blocks: [frame, global]
   gradient_checkpointing: true
+  compile: false  # torch.compile the blocks
 head:
   features: 64
   out_channels: [48, 96, 192, 384]

@@ -17,6 +17,7 @@ aggregator:
   aa_block_size: 1
   pe_blocks: [frame, global]
   gradient_checkpointing: false
+  compile: false  # torch.compile the blocks
 head:
   features: 16
   out_channels: [8, 16, 32, 32]

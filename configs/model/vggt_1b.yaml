@@ -16,6 +16,7 @@ aggregator:
   aa_block_size: 1
   pe_blocks: [frame, global]
   gradient_checkpointing: true
+  compile: false  # torch.compile the blocks
 head:
   features: 256
   out_channels: [256, 512, 1024, 1024]

@@ -32,6 +32,7 @@ class Aggregator(nn.Module):
         output_layers: aggregator outputs to keep (indices into the ``depth`` outputs); others
             are dropped as soon as they are made.
         gradient_checkpointing: recompute each block in the backward pass (training).
+        compile: ``torch.compile`` the blocks (see :meth:`compile_blocks`).
     """
 
     def __init__(
@@ -49,6 +50,7 @@ class Aggregator(nn.Module):
         pe_blocks: Sequence[str] = ATTENTION_KINDS,
         output_layers: Sequence[int] = (4, 11, 17, 23),
         gradient_checkpointing: bool = False,
+        compile: bool = False,
     ):
         super().__init__()
         if patch_embed.embed_dim != embed_dim:
@@ -81,8 +83,16 @@ class Aggregator(nn.Module):
 
         self.frame_blocks = blocks()
         self.global_blocks = blocks()
+        if compile:
+            self.compile_blocks()
         self.camera_token = nn.Parameter(torch.randn(1, 2, 1, embed_dim) * 1e-6)
         self.register_token = nn.Parameter(torch.randn(1, 2, num_register_tokens, embed_dim) * 1e-6)
+
+    def compile_blocks(self, **options) -> None:
+        """``torch.compile`` every block in place (``options`` go to ``torch.compile``, e.g.
+        ``backend``, ``mode``); the weights and the state dict stay the same."""
+        for block in (*self.frame_blocks, *self.global_blocks):
+            block.compile(**options)
 
     @property
     def head_dim(self) -> int:

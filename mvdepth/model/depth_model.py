@@ -20,7 +20,12 @@ class MVDepthModel(nn.Module):
         aggregator: the trunk (holds the frozen backbone as ``aggregator.patch_embed``).
         depth_head: DPT head over ``2 * embed_dim`` channels.
         encoding: PE preset name, ``{"qk", "vo"}`` mapping or spec (see :mod:`mvdepth.pe`).
+
+    ``check_cameras`` (default on): validate the cameras in every forward. The trainer turns it
+    off and checks each batch on the CPU instead, so a training forward never waits for the GPU.
     """
+
+    check_cameras: bool = True
 
     def __init__(
         self,
@@ -58,6 +63,23 @@ class MVDepthModel(nn.Module):
             ``{"depth": (B, S, H, W), "depth_conf": (B, S, H, W)}``; depth is z-depth (> 0),
             confidence is > 1.
         """
+        H, W = images.shape[-2:]
+        layers = self.aggregate(images, extrinsics, intrinsics)
+        # The head runs in float32 even under autocast, as VGGT's.
+        with torch.autocast(device_type=images.device.type, enabled=False):
+            layers = {i: layers[i].float() for i in self.depth_head.intermediate_layer_idx}
+            depth, confidence = self.depth_head(layers, (H, W), self.aggregator.patch_start_idx)
+        return {"depth": depth, "depth_conf": confidence}
+
+    def aggregate(
+        self,
+        images: Tensor,
+        extrinsics: Tensor | None = None,
+        intrinsics: Tensor | None = None,
+    ) -> dict[int, Tensor]:
+        """The trunk alone (what VGGT calls the aggregator): ``{layer: (B, S, T, 2C)}`` for the
+        aggregator's ``output_layers``; arguments as in :meth:`forward`. The cameras are
+        checked (a few host-device syncs on a GPU) unless ``check_cameras`` is off."""
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be (B, S, 3, H, W), got {tuple(images.shape)}")
         B, S, _, H, W = images.shape
@@ -65,7 +87,7 @@ class MVDepthModel(nn.Module):
         if extrinsics is not None and extrinsics.shape[:2] != (B, S):
             shape = tuple(extrinsics.shape)
             raise ValueError(f"extrinsics must be ({B}, {S}, 4, 4) to match images, got {shape}")
-        if extrinsics is not None:
+        if extrinsics is not None and self.check_cameras:
             validate_cameras(extrinsics, intrinsics)
         head_dim = self.aggregator.head_dim
         specials = self.aggregator.patch_start_idx
@@ -78,15 +100,10 @@ class MVDepthModel(nn.Module):
             image_size=(H, W),
             num_special_tokens=specials,
             device=images.device,
-            validate=False,  # checked above
+            validate=False,  # checked above, or trusted
         )
         plain = PEContext("none", head_dim=head_dim, grid_size=grid, num_special_tokens=specials)
-        layers = self.aggregator(images, pe, plain)
-        # The head runs in float32 even under autocast, as VGGT's.
-        with torch.autocast(device_type=images.device.type, enabled=False):
-            layers = {i: layers[i].float() for i in self.depth_head.intermediate_layer_idx}
-            depth, confidence = self.depth_head(layers, (H, W), specials)
-        return {"depth": depth, "depth_conf": confidence}
+        return self.aggregator(images, pe, plain)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         """Everything but the frozen backbone."""

@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 
 from mvdepth.data import DynamicBatchSampler, MixtureDataset, build_dataset, collate_views
 from mvdepth.eval.evaluate import build_val_sets, evaluate_dataset
+from mvdepth.geometry import validate_cameras
 from mvdepth.train.checkpoint import (
     load_trainable_weights,
     resolve_resume,
@@ -118,6 +119,9 @@ class Trainer:
         self.run_dir = Path(cfg.run_dir)
         self.checkpoints = self.run_dir / "checkpoints"
         self.model = seeded_model(cfg).to(self.device)
+        # Batches are checked on the CPU before they move (check_first_batch and train_step),
+        # so the forward never waits for the GPU to validate cameras.
+        self.model.check_cameras = False
         self.params = self.model.trainable_parameters()
         self.optimizer = torch.optim.AdamW(
             self.params, lr=float(train_cfg.lr), weight_decay=float(train_cfg.weight_decay)
@@ -252,10 +256,13 @@ class Trainer:
         images = 0
         skipped = None
         for micro in range(accumulation):
-            batch = _to_device(next(batches), self.device)
+            batch = next(batches)
             if not self.checked:  # the first batch of this run, fresh or resumed
                 self.check_first_batch(batch)
                 self.checked = True
+            if batch.get("extrinsics") is not None:
+                validate_cameras(batch["extrinsics"], batch["intrinsics"])  # on the CPU
+            batch = _to_device(batch, self.device)
             images += batch["images"].shape[0] * batch["images"].shape[1]
             valid = batch["valid"]
             self.depth_stats += torch.tensor(

@@ -1,28 +1,27 @@
-"""Timing and peak-memory helpers shared by the benchmark scripts in ``tools/``."""
+"""Timing, peak memory and machine description for the benchmarks.
+
+Timing: medians of repeated calls after warm-up, synchronised on CUDA. Peak memory: CUDA's
+allocator statistics, and on the CPU the exact allocation stream of the PyTorch profiler
+(allocations and frees of every tensor, in order), so that CPU numbers compare like for like
+and an ``N x N`` buffer cannot hide in the allocator's pool.
+"""
 
 from __future__ import annotations
 
 import os
 import platform
 import statistics
-import threading
 import time
 from collections.abc import Callable, Sequence
 
 import torch
 
 
-def _rss_bytes() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-
 class PeakMemory:
-    """Peak memory a block adds on top of what was allocated when it started.
+    """Peak tensor memory a block allocates on top of what was live when it started.
 
-    CUDA: ``torch.cuda.max_memory_allocated``. CPU: the process RSS sampled every millisecond
-    by a background thread (Linux ``/proc``), which catches any buffer that lives for longer
-    than a sample, such as an ``N x N`` attention matrix.
+    CUDA: ``torch.cuda.max_memory_allocated``. CPU: the profiler's memory events (each op's own
+    allocations and every free, in time order); this slows the block down, so time it apart.
     """
 
     def __init__(self, device: torch.device | str):
@@ -35,31 +34,34 @@ class PeakMemory:
             torch.cuda.reset_peak_memory_stats(self.device)
             self._start = torch.cuda.memory_allocated(self.device)
             return self
-        self._start = _rss_bytes()
-        self._peak = self._start
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._sample, daemon=True)
-        self._thread.start()
-        return self
+        from torch.profiler import ProfilerActivity, profile
 
-    def _sample(self) -> None:
-        while not self._stop.is_set():
-            self._peak = max(self._peak, _rss_bytes())
-            time.sleep(0.001)
+        self._profile = profile(activities=[ProfilerActivity.CPU], profile_memory=True)
+        self._profile.__enter__()
+        return self
 
     def __exit__(self, *exc) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
             self.peak_bytes = torch.cuda.max_memory_allocated(self.device) - self._start
             return
-        self._stop.set()
-        self._thread.join()
-        self.peak_bytes = max(self._peak, _rss_bytes()) - self._start
+        self._profile.__exit__(*exc)
+        events = sorted(self._profile.events(), key=lambda e: e.time_range.start)
+        live = peak = 0
+        for event in events:
+            live += event.self_cpu_memory_usage
+            peak = max(peak, live)
+        self.peak_bytes = peak
 
 
-def time_call(fn: Callable[[], object], *, repeats: int, device: torch.device | str) -> float:
-    """Median wall time in seconds of ``repeats`` calls of ``fn`` (device-synchronised)."""
+def time_call(
+    fn: Callable[[], object], *, repeats: int, device: torch.device | str, warmup: int = 1
+) -> float:
+    """Median wall time in seconds of ``repeats`` calls of ``fn`` after ``warmup`` calls
+    (device-synchronised)."""
     device = torch.device(device)
+    for _ in range(warmup):
+        fn()
     times = []
     for _ in range(repeats):
         if device.type == "cuda":
@@ -85,6 +87,30 @@ def device_description(device: torch.device) -> str:
         return f"cuda ({torch.cuda.get_device_name(device)})"
     chip = platform.processor() or platform.machine()
     return f"cpu ({chip}, {torch.get_num_threads()} threads)"
+
+
+def machine_info(device: torch.device | str = "cpu") -> dict:
+    """What a benchmark table must say about where it ran."""
+    device = torch.device(device)
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
+    except (OSError, StopIteration):
+        pass
+    info = {
+        "device": device_description(device),
+        "cpu": cpu,
+        "cpu_cores": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "platform": platform.platform(),
+    }
+    if device.type == "cuda":
+        info["cuda"] = torch.version.cuda
+        info["gpu"] = torch.cuda.get_device_name(device)
+    return info
 
 
 def report(

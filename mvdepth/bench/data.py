@@ -1,37 +1,26 @@
 """Loader throughput: views per second of one DataLoader worker, per dataset.
 
 Each file-backed loader reads fixtures written in its exact on-disk format at a typical
-resolution (rendered procedurally, see ``mvdepth.data.fixtures``); ``synthetic`` renders its
-views. Every item has ``--views`` views at ``--size`` (H W), without augmentation. One worker
-process with one thread is one core.
-
-python tools/bench_data.py                      # all loaders, markdown table
-python tools/bench_data.py --datasets synthetic --items 20
+resolution (:mod:`mvdepth.data.fixtures`); ``synthetic`` renders its views. Items have
+``views`` views at ``size``, without augmentation. The worker runs torch, OpenCV and ray
+casting on one thread: one worker is one core.
 """
 
-# ruff: noqa: E402  (the thread settings must precede numpy and torch)
 from __future__ import annotations
 
-import os
-
-# One worker = one core: keep BLAS/OpenMP pools from spinning on other cores.
-for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_name, "1")
-
-import argparse
-import platform
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
+import cv2
 import torch
 from torch.utils.data import DataLoader
+from tqdm.auto import tqdm
 
 from mvdepth.data import build_dataset
 from mvdepth.data import fixtures as fx
-from mvdepth.utils.benchmark import markdown_table
 
-# Stored resolutions (H, W) of the fixtures: what each dataset ships (CO3D varies per sequence).
 SOURCES = {
     "co3d": "JPEG 600x800 + float16 PNG depth + 1-bit mask",
     "arkitscenes": "3dod: PNG 192x256 + uint16 depth 192x256",
@@ -40,9 +29,11 @@ SOURCES = {
     "megasynth": "RGBA PNG 512x512 + float32 EXR depth",
     "synthetic": "rendered (open3d ray casting)",
 }
+"""What each benchmark dataset is stored as (the datasets' own resolutions)."""
 
 
 def write_fixtures(name: str, root: Path, frames: int) -> tuple[str, dict]:
+    """Write a two-scene fixture of ``name`` under ``root``: ``(loader name, options)``."""
     if name == "co3d":
         fx.write_co3d(root, sequences={"100_1_1": frames, "100_1_2": frames}, size=(600, 800))
         return "co3d", {"categories": ["apple"], "min_frames": 2}
@@ -67,64 +58,71 @@ def write_fixtures(name: str, root: Path, frames: int) -> tuple[str, dict]:
                 root, f"{i:08d}-0000-4000-8000-000000000000", count=frames, size=(512, 512), seed=i
             )
         return "megasynth", {}
-    raise ValueError(name)
+    raise ValueError(f"no benchmark fixture for {name!r}; choose from {sorted(SOURCES)}")
+
+
+def _one_thread(_: int) -> None:
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+def _as_is(item: dict) -> dict:
+    return item
 
 
 def views_per_second(dataset, items: int, views: int) -> float:
+    """Views/s of one worker over ``items`` items, after its start-up and a warm-up item.
+
+    The worker is spawned, not forked: a fork of a process whose OpenMP pool has run (the
+    model suites before) can deadlock in the child.
+    """
     loader = DataLoader(
         dataset, batch_size=None, sampler=list(range(items + 1)), num_workers=1, prefetch_factor=2,
-        persistent_workers=False, collate_fn=lambda item: item,
+        persistent_workers=False, collate_fn=_as_is, worker_init_fn=_one_thread,
+        multiprocessing_context="spawn",
     )  # fmt: skip
     iterator = iter(loader)
-    next(iterator)  # worker start-up and warm-up are not loader throughput
+    next(iterator)
     start = time.perf_counter()
     for _ in range(items):
         next(iterator)
     return items * views / (time.perf_counter() - start)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
-    )
-    parser.add_argument("--datasets", nargs="+", default=list(SOURCES), choices=list(SOURCES))
-    parser.add_argument("--views", type=int, default=8)
-    parser.add_argument("--size", type=int, nargs=2, default=(392, 518), metavar=("H", "W"))
-    parser.add_argument("--items", type=int, default=12)
-    parser.add_argument("--threads", type=int, default=1, help="ray-casting threads (synthetic)")
-    args = parser.parse_args()
-    cpu = f"{platform.machine()}, {os.cpu_count()} cores"
-    torch.set_num_threads(1)
-    size = tuple(args.size)
+def bench_data(
+    datasets: Sequence[str] = tuple(SOURCES),
+    *,
+    views: int = 8,
+    size: tuple[int, int] = (392, 518),
+    items: int = 12,
+    raycast_threads: int = 1,
+    progress: bool = True,
+) -> list[dict]:
+    """One row per dataset: views/s of one worker."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for name in args.datasets:
-            common = dict(num_views=args.views, image_size=size)
+        for name in tqdm(datasets, desc="data", unit="dataset", disable=not progress):
+            common = dict(num_views=views, image_size=tuple(size))
             if name == "synthetic":
                 dataset = build_dataset(
-                    "synthetic", **common, length=args.items + 1, raycast_threads=args.threads
+                    "synthetic", **common, length=items + 1, raycast_threads=raycast_threads
                 )
             else:
                 root = Path(tmp) / name
-                loader, options = write_fixtures(name, root, frames=args.views + 2)
+                loader, options = write_fixtures(name, root, frames=views + 2)
                 dataset = build_dataset(
                     loader, root, "all", **common, augment=False, cache_dir=Path(tmp) / "cache",
                     progress=False, **options,
                 )  # fmt: skip
                 # Fixture scenes repeat: cycle over them for the requested number of items.
                 dataset.index = dataset.index.subset(
-                    [i % len(dataset.index) for i in range(args.items + 1)]
+                    [i % len(dataset.index) for i in range(items + 1)]
                 )
-            rate = views_per_second(dataset, args.items, args.views)
-            rows.append([name, SOURCES[name], f"{rate:.1f}"])
-            print(f"{name}: {rate:.1f} views/s", flush=True)
-    print()
-    print(
-        f"{args.views} views of {size[1]}x{size[0]} per item, 1 worker, "
-        f"{args.threads} ray-casting thread(s); {cpu}"
-    )
-    print(markdown_table(["dataset", "stored as", "views/s per worker"], rows))
+            rate = views_per_second(dataset, items, views)
+            rows.append({"dataset": name, "stored_as": SOURCES[name], "views_per_s": rate})
+    return rows
 
 
-if __name__ == "__main__":
-    main()
+def data_table(rows: list[dict]) -> tuple[list[str], list[list]]:
+    headers = ["dataset", "stored as", "views/s per worker"]
+    return headers, [[r["dataset"], r["stored_as"], f"{r['views_per_s']:.1f}"] for r in rows]
