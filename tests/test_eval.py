@@ -120,7 +120,7 @@ def test_eval_reproduces_validation_and_resumes(trained_run, tmp_path, monkeypat
     monkeypatch.undo()
     eval_cli.main([
         str(run_dir / "model.safetensors"), "--out", str(out), "--alignment", "median",
-        "--items", "2",
+        "data.val.0.items=2",  # a config override among the options
     ])  # fmt: skip
     median = [
         r
@@ -139,3 +139,12 @@ def test_eval_errors(tmp_path):
         eval_cli.main([str(tmp_path / "missing")])
     with pytest.raises(SystemExit, match="no checkpoints"):
         eval_cli.main([str(tmp_path)])
+
+
+def test_items_caps_every_validation_set():
+    from mvdepth.eval.evaluate import build_val_sets
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=["experiment=demo"])
+    assert build_val_sets(cfg)["synthetic"][1] == 32
+    assert build_val_sets(cfg, items=5)["synthetic"][1] == 5

@@ -354,3 +354,10 @@ def test_curves_from_metrics_with_a_torn_last_line(tmp_path):
     assert len(rows) == 43 and rows[-1] == {"step": 42, "train/loss": 0.1}
     png = plot_curves(metrics, tmp_path / "curves.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 10_000
+
+
+def test_bad_training_settings_fail_at_start(tmp_path):
+    with pytest.raises(ValueError, match="train.steps must be >= 1"):
+        Trainer(config(tmp_path, "train.steps=0"))
+    with pytest.raises(ValueError, match="train.lr must be positive"):
+        Trainer(config(tmp_path, "train.lr=0"))

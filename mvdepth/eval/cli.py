@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--items", type=int, help="at most this many samples per set")
     parser.add_argument("--units", nargs="+", choices=UNITS, default=list(UNITS))
     parser.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda if available)")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)
     checkpoints = checkpoints_of(args.path)
     run_dir = args.path if args.path.is_dir() else args.path.parent
     if run_dir.name == "checkpoints":

@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     parser.add_argument("--voxel-size", type=float, help="voxel down-sampling, in camera units")
     parser.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda if available)")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)
 
     from mvdepth.train.checkpoint import load_model
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from mvdepth.utils.io import atomic_path
@@ -131,8 +132,12 @@ def load_model(path: str | Path, overrides: list[str] | tuple[str, ...] = ()):
         if not config.is_file():
             raise FileNotFoundError(f"{path}: the run's config.yaml is not beside it ({config})")
         cfg, weights, step = OmegaConf.load(config), load_state_dict_file(path), None
-    if overrides:
-        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+    for override in overrides:
+        key, sep, value = override.partition("=")
+        if not sep:
+            raise ValueError(f"config override {override!r} is not key=value")
+        # key may index lists (data.val.0.items); values are YAML (numbers, lists, null).
+        OmegaConf.update(cfg, key, yaml.safe_load(value), force_add=True)
     model = seeded_model(cfg)
     if path.suffix == ".pt":
         load_trainable_weights(model, weights, path)

@@ -112,6 +112,11 @@ class Trainer:
 
         self.cfg = cfg
         train_cfg = cfg.train
+        for key in ("steps", "accumulation", "log_every", "val_every", "save_every"):
+            if int(train_cfg.get(key, 1)) < 1:
+                raise ValueError(f"train.{key} must be >= 1, got {train_cfg.get(key)}")
+        if float(train_cfg.lr) <= 0:
+            raise ValueError(f"train.lr must be positive, got {train_cfg.lr}")
         precision = resolve_precision(train_cfg.get("precision", "auto"), torch.cuda.is_available())
         self.accelerator = Accelerator(mixed_precision=precision, cpu=not torch.cuda.is_available())
         self.device = self.accelerator.device

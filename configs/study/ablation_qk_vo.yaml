@@ -1,0 +1,23 @@
+# The paper's Tables 1-2 grid: qk x vo encodings in {none, 2D, P, P+2D}, on the small CPU
+# setting with orbit trajectories (16 encodings x 3 seeds, ~45 s per run on 2 cores):
+#   python tools/study.py ablation_qk_vo --jobs 2 threads_per_run=1
+experiment: study_small
+pes:
+  - {name: 'qk_none__vo_none', qk: 'none', vo: 'none'}
+  - {name: 'qk_none__vo_2D', qk: 'none', vo: '2D'}
+  - {name: 'qk_none__vo_P', qk: 'none', vo: 'P'}
+  - {name: 'qk_none__vo_P+2D', qk: 'none', vo: 'P+2D'}
+  - {name: 'qk_2D__vo_none', qk: '2D', vo: 'none'}
+  - {name: 'qk_2D__vo_2D', qk: '2D', vo: '2D'}
+  - {name: 'qk_2D__vo_P', qk: '2D', vo: 'P'}
+  - {name: 'qk_2D__vo_P+2D', qk: '2D', vo: 'P+2D'}
+  - {name: 'qk_P__vo_none', qk: 'P', vo: 'none'}
+  - {name: 'qk_P__vo_2D', qk: 'P', vo: '2D'}
+  - {name: 'qk_P__vo_P', qk: 'P', vo: 'P'}
+  - {name: 'qk_P__vo_P+2D', qk: 'P', vo: 'P+2D'}
+  - {name: 'qk_P+2D__vo_none', qk: 'P+2D', vo: 'none'}
+  - {name: 'qk_P+2D__vo_2D', qk: 'P+2D', vo: '2D'}
+  - {name: 'qk_P+2D__vo_P', qk: 'P+2D', vo: 'P'}
+  - {name: 'qk_P+2D__vo_P+2D', qk: 'P+2D', vo: 'P+2D'}
+seeds: [0, 1, 2]
+metric: l1

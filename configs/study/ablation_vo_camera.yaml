@@ -1,0 +1,14 @@
+# The paper's Table 3: which camera components the value-output stream encodes (each +2D),
+# with qk = P+2D, on the small CPU setting with orbit trajectories:
+#   python tools/study.py ablation_vo_camera --jobs 2 threads_per_run=1
+experiment: study_small
+pes:
+  - {name: 'vo_KRt', qk: 'P+2D', vo: 'KRt+2D'}
+  - {name: 'vo_Rt', qk: 'P+2D', vo: 'Rt+2D'}
+  - {name: 'vo_KR', qk: 'P+2D', vo: 'KR+2D'}
+  - {name: 'vo_Kt', qk: 'P+2D', vo: 'Kt+2D'}
+  - {name: 'vo_K', qk: 'P+2D', vo: 'K+2D'}
+  - {name: 'vo_R', qk: 'P+2D', vo: 'R+2D'}
+  - {name: 'vo_t', qk: 'P+2D', vo: 't+2D'}
+seeds: [0, 1, 2]
+metric: l1

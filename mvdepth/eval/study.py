@@ -1,0 +1,228 @@
+"""A PE study: a grid of encodings x seeds (x optional factors such as the camera trajectory),
+each trained, every checkpoint evaluated, then one comparison table and one curve figure.
+
+A study preset (``configs/study/<name>.yaml``) names the training experiment, the encodings
+(preset names or ``{name, qk, vo}`` ablation points), the seeds, optional factors (each level a
+list of config overrides) and how to launch one run. Runs live in
+``<out>/<factor levels>/<pe>-seed<seed>/``; a run whose ``model.safetensors`` exists is complete
+and skipped, an interrupted one resumes from its newest checkpoint (``resume=auto``), and the
+evaluation of finished checkpoints is never repeated (:mod:`mvdepth.eval.evaluate`). Each run is
+its own process, so one failing run is reported and the others go on.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from mvdepth.config import CONFIG_DIR
+from mvdepth.eval.evaluate import evaluate_checkpoints
+from mvdepth.train.checkpoint import list_checkpoints
+
+STUDY_DIR = CONFIG_DIR / "study"
+
+
+@dataclass
+class RunSpec:
+    """One training run of a study."""
+
+    pe: str
+    seed: int
+    levels: dict[str, str]
+    overrides: list[str]
+    run_dir: Path
+
+    @property
+    def group(self) -> str:
+        return "/".join(f"{k}={v}" for k, v in self.levels.items()) or "all"
+
+
+@dataclass
+class Study:
+    """A parsed study preset (see the module docstring)."""
+
+    name: str
+    experiment: str
+    pes: list
+    seeds: list[int]
+    factors: dict[str, dict[str, list[str]]] = field(default_factory=dict)
+    overrides: list[str] = field(default_factory=list)
+    launch: list[str] = field(default_factory=lambda: [sys.executable, "-m", "mvdepth.train.cli"])
+    metric: str = "l1"
+    threads_per_run: int | None = None
+
+    @classmethod
+    def load(cls, preset: str | Path, overrides: list[str] = ()) -> Study:
+        """``preset``: a name in ``configs/study/`` or a YAML path; ``overrides``: dotlist."""
+        path = Path(preset)
+        if not path.suffix:
+            path = STUDY_DIR / f"{preset}.yaml"
+        if not path.is_file():
+            known = sorted(p.stem for p in STUDY_DIR.glob("*.yaml"))
+            raise FileNotFoundError(f"study preset {preset!r} not found; known: {known}")
+        cfg = OmegaConf.load(path)
+        if overrides:
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+        data = OmegaConf.to_container(cfg, resolve=True)
+        data.setdefault("name", path.stem)
+        missing = {"experiment", "pes", "seeds"} - set(data)
+        if missing:
+            raise ValueError(f"{path}: a study needs {sorted(missing)}")
+        return cls(**data)
+
+    def runs(self, out: Path) -> list[RunSpec]:
+        """Every run of the grid, factors outermost, then encodings, then seeds."""
+        names = list(self.factors)
+        grids = [list(self.factors[n].items()) for n in names]
+        runs = []
+        for combination in itertools.product(*grids) if names else [()]:
+            levels = {n: level for n, (level, _) in zip(names, combination, strict=True)}
+            factor_overrides = [o for _, extra in combination for o in extra]
+            folder = out.joinpath(*(f"{n}-{lv}" for n, lv in levels.items()))
+            for pe in self.pes:
+                label, pe_overrides = _pe_overrides(pe)
+                for seed in self.seeds:
+                    run_dir = folder / f"{label}-seed{seed}"
+                    overrides = [
+                        f"experiment={self.experiment}", *pe_overrides, f"seed={seed}",
+                        f"run_dir={run_dir}", "resume=auto", *self.overrides, *factor_overrides,
+                    ]  # fmt: skip
+                    runs.append(RunSpec(label, seed, levels, overrides, run_dir))
+        return runs
+
+
+def _pe_overrides(pe) -> tuple[str, list[str]]:
+    """``(label, overrides)`` of a preset name or an ``{name, qk, vo}`` ablation point."""
+    if isinstance(pe, str):
+        return pe, [f"pe={pe}"]
+    if not isinstance(pe, dict) or not {"name", "qk", "vo"} <= set(pe):
+        raise ValueError(f"a study PE is a preset name or {{name, qk, vo}}, got {pe!r}")
+    name = str(pe["name"])
+    return name, ["pe=ablation", f"pe.name={name}", f"pe.qk={pe['qk']}", f"pe.vo={pe['vo']}"]
+
+
+def is_complete(run: RunSpec) -> bool:
+    return (run.run_dir / "model.safetensors").is_file()
+
+
+def train_run(study: Study, run: RunSpec) -> tuple[RunSpec, int]:
+    """Launch one run (its output to ``<run_dir>/train.log``); returns its exit code."""
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    if study.threads_per_run:
+        env["OMP_NUM_THREADS"] = str(study.threads_per_run)
+    with open(run.run_dir / "train.log", "a") as log:
+        code = subprocess.call(
+            [*study.launch, *run.overrides], stdout=log, stderr=subprocess.STDOUT, env=env
+        )
+    return run, code
+
+
+def run_study(
+    study: Study, out: Path, *, jobs: int = 1, items: int | None = None, progress: bool = True
+) -> dict:
+    """Train what is missing, evaluate every checkpoint, write the table and the figure."""
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    runs = study.runs(out)
+    todo = [r for r in runs if not is_complete(r)]
+    failed = []
+    bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc="runs", disable=not progress)
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        for run, code in pool.map(lambda r: train_run(study, r), todo):
+            bar.update(1)
+            if code:
+                failed.append(run)
+                bar.write(f"run {run.run_dir} failed (exit {code}); see its train.log")
+    bar.close()
+    done = [r for r in runs if is_complete(r)]
+    for run in tqdm(done, desc="evaluating", disable=not progress):
+        checkpoints = list_checkpoints(run.run_dir / "checkpoints")
+        evaluate_checkpoints(
+            [*checkpoints, run.run_dir / "model.safetensors"], run.run_dir / "eval",
+            items=items, units=("normalised",),
+        )  # fmt: skip
+    table = comparison_table(done, study.metric)
+    figures = []
+    if done:
+        from mvdepth.eval.curves import plot_pe_curves
+
+        for group in sorted({r.group for r in done}):
+            members = [r.run_dir for r in done if r.group == group]
+            label = group.replace("/", "_").replace("=", "-")
+            stem = out / ("curves" if group == "all" else f"curves-{label}")
+            figures += plot_pe_curves(members, out=stem, metric=study.metric)
+    (out / "table.md").write_text(table)
+    return {"runs": len(runs), "failed": [str(r.run_dir) for r in failed], "figures": figures}
+
+
+def _eval_curve(run: RunSpec, metric: str) -> dict[int, float]:
+    """``{step: value}`` of the run's evaluated checkpoints (final weights as the last step)."""
+    from mvdepth.utils.io import read_jsonl
+
+    rows = read_jsonl(run.run_dir / "eval" / "results.jsonl")
+    curve: dict[int, float] = {}
+    final = None
+    for r in rows:
+        if "dataset" not in r or r["units"] != "normalised":
+            continue
+        if r["step"] is None:
+            final = r[metric]
+        else:
+            curve[int(r["step"])] = r[metric]
+    if final is not None and curve:
+        curve[max(curve)] = final  # the exported weights are the last checkpoint's
+    return curve
+
+
+def comparison_table(runs: list[RunSpec], metric: str = "l1") -> str:
+    """Markdown: per factor level, per PE, mean +- std over seeds at the final step and at
+    the best step (lowest mean over seeds), and the final difference to ``rope``."""
+    lines = []
+    for group in sorted({r.group for r in runs}):
+        members = [r for r in runs if r.group == group]
+        stats = {}
+        for pe in dict.fromkeys(r.pe for r in members):
+            curves = [c for c in (_eval_curve(r, metric) for r in members if r.pe == pe) if c]
+            if curves:
+                steps = sorted(set.intersection(*(set(c) for c in curves)))
+                stats[pe] = (steps, np.array([[c[s] for s in steps] for c in curves]))
+        lines += [
+            f"### {group}\n",
+            f"| PE | seeds | final {metric} | best {metric} | best step | final vs rope |",
+            "|---|---|---|---|---|---|",
+        ]
+        rope = stats["rope"][1][:, -1] if "rope" in stats else None
+        for pe, (steps, values) in stats.items():  # values: (seeds, steps)
+            ddof = 1 if len(values) > 1 else 0
+            mean, std = values.mean(axis=0), values.std(axis=0, ddof=ddof)
+            best = int(np.argmin(mean))
+            versus = "-" if pe == "rope" else _versus(values[:, -1], rope)
+            lines.append(
+                f"| {pe} | {len(values)} | {mean[-1]:.4f} ± {std[-1]:.4f} | "
+                f"{mean[best]:.4f} ± {std[best]:.4f} | {steps[best]} | {versus} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _versus(values: np.ndarray, rope: np.ndarray | None) -> str:
+    """Mean difference to rope and Welch's t statistic (|t| > ~2.8 at 3 + 3 seeds is p < 0.05)."""
+    if rope is None:
+        return "-"
+    diff = values.mean() - rope.mean()
+    if len(values) < 2 or len(rope) < 2:
+        return f"{diff:+.4f}"
+    spread = math.sqrt(values.var(ddof=1) / len(values) + rope.var(ddof=1) / len(rope))
+    t = diff / spread if spread > 0 else float("inf") * np.sign(diff)
+    return f"{diff:+.4f} (t = {t:+.1f})"

@@ -1,0 +1,101 @@
+"""The PE study tool: the grid, the table by hand, and a toy study end to end (resumable)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from mvdepth.eval import study as study_module
+from mvdepth.eval.study import RunSpec, Study, comparison_table, run_study
+
+
+def test_presets_expand_to_their_grids(tmp_path):
+    small = Study.load("small_cpu")
+    runs = small.runs(tmp_path)
+    assert len(runs) == 5 * 3 * 3
+    first = runs[0]
+    assert first.run_dir == tmp_path / "trajectory-orbit" / "rope-seed0"
+    assert (
+        "pe=rope" in first.overrides and "data.train.0.options.trajectory=orbit" in first.overrides
+    )
+    assert {r.levels["trajectory"] for r in runs} == {"orbit", "pan", "dolly"}
+    qk_vo = Study.load("ablation_qk_vo").runs(tmp_path)
+    assert len(qk_vo) == 16 * 3
+    assert "pe.qk=P+2D" in qk_vo[-1].overrides and "pe.vo=P+2D" in qk_vo[-1].overrides
+    assert len(Study.load("ablation_vo_camera").runs(tmp_path)) == 7 * 3
+    assert Study.load("paper_depth").launch[:2] == ["accelerate", "launch"]
+    assert Study.load("small_cpu", ["seeds=[4]"]).seeds == [4]
+    with pytest.raises(FileNotFoundError, match="small_cpu"):
+        Study.load("nope")
+
+
+def fake_run(root, pe, seed, values):
+    run = RunSpec(pe, seed, {}, [], root / f"{pe}-seed{seed}")
+    (run.run_dir / "eval").mkdir(parents=True)
+    rows = [
+        {"checkpoint": f"c{step}", "step": step, "dataset": "synthetic", "units": "normalised",
+         "l1": value}
+        for step, value in zip((100, 200, 300), values, strict=True)
+    ]  # fmt: skip
+    rows.append({"checkpoint": "model.safetensors", "step": None, "dataset": "synthetic",
+                 "units": "normalised", "l1": values[-1]})  # fmt: skip
+    (run.run_dir / "eval" / "results.jsonl").write_text("\n".join(map(json.dumps, rows)))
+    return run
+
+
+def test_comparison_table_by_hand(tmp_path):
+    runs = [
+        fake_run(tmp_path, "rope", 0, [1.0, 0.8, 0.9]),
+        fake_run(tmp_path, "rope", 1, [1.2, 1.0, 1.1]),
+        fake_run(tmp_path, "prope", 0, [0.9, 0.6, 0.7]),
+        fake_run(tmp_path, "prope", 1, [1.1, 0.6, 0.5]),
+    ]
+    table = comparison_table(runs)
+    std = np.std([0.9, 1.1], ddof=1)
+    assert f"| rope | 2 | 1.0000 ± {std:.4f} | 0.9000 ± {std:.4f} | 200 | - |" in table
+    # prope: final mean 0.6, best mean 0.6 at step 200 (first minimum), vs rope -0.4.
+    t = -0.4 / math.sqrt(np.var([0.7, 0.5], ddof=1) / 2 + np.var([0.9, 1.1], ddof=1) / 2)
+    assert (
+        f"| prope | 2 | 0.6000 ± {np.std([0.7, 0.5], ddof=1):.4f} | 0.6000 ± 0.0000 | 200 |"
+        in table
+    )
+    assert f"-0.4000 (t = {t:+.1f})" in table
+
+
+def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
+    preset = tmp_path / "toy.yaml"
+    preset.write_text(
+        "experiment: study_small\n"
+        "pes: [rope, prope]\n"
+        "seeds: [0]\n"
+        "factors:\n"
+        "  trajectory:\n"
+        "    orbit: [data.train.0.options.trajectory=orbit]\n"
+        "    broken: [train.steps=-1]\n"  # this level's runs fail: the study goes on
+        "overrides: [train.steps=2, train.val_every=1, train.save_every=1, data.val.0.items=2,\n"
+        "            data.image_width=28, 'data.val.0.image_size=[28,28]',\n"
+        "            model.backbone.embed_dim=32, model.aggregator.embed_dim=32]\n"
+    )
+    study = Study.load(preset, ["threads_per_run=1"])
+    out = tmp_path / "study"
+    result = run_study(study, out, jobs=2, progress=False)
+    assert len(result["failed"]) == 2 and all("broken" in f for f in result["failed"])
+    table = (out / "table.md").read_text()
+    assert "### trajectory=orbit" in table and "| rope | 1 |" in table and "| prope | 1 |" in table
+    assert "broken" not in table
+    assert (out / "curves-trajectory-orbit.png").stat().st_size > 10_000
+    assert (out / "curves-trajectory-orbit.pdf").read_bytes().startswith(b"%PDF")
+    evaluated = (out / "trajectory-orbit" / "rope-seed0" / "eval" / "results.jsonl").read_text()
+    assert evaluated.count('"complete": true') == 3  # checkpoints 1, 2 and the final weights
+
+    # Again: finished runs are not trained again, finished evaluations not repeated.
+    def no_training(study, run):
+        assert "broken" in str(run.run_dir), f"{run.run_dir} was trained again"
+        return run, 1
+
+    monkeypatch.setattr(study_module, "train_run", no_training)
+    run_study(study, out, jobs=1, progress=False)
+    assert (
+        out / "trajectory-orbit" / "rope-seed0" / "eval" / "results.jsonl"
+    ).read_text() == evaluated
