@@ -427,3 +427,60 @@ def test_bad_inputs_name_the_argument():
         call(num_special_tokens=-1)
     with pytest.raises(ValueError, match="unknown encoding"):
         call(encoding="pope")
+
+
+def per_token(kwargs, tokens_per_frame):
+    """The per-frame cameras of ``kwargs`` repeated for every token of their frame."""
+    out = dict(kwargs)
+    out["viewmats"] = kwargs["viewmats"][:, :, None].expand(-1, -1, tokens_per_frame, -1, -1)
+    out["intrinsics"] = kwargs["intrinsics"][:, :, None].expand(-1, -1, tokens_per_frame, -1, -1)
+    return out
+
+
+@pytest.mark.parametrize("shape", SHAPES, ids=lambda s: f"D{s[5]}-S{s[1]}-sp{s[4]}")
+@pytest.mark.parametrize("encoding", list(ENCODINGS) + ABLATIONS[-4:], ids=str)
+def test_per_frame_cameras_are_per_token_cameras_broadcast(encoding, shape):
+    q, k, v, kwargs = make_case(shape)
+    batch, frames, _, grid, special, dim, _ = shape
+    tokens = special + grid[0] * grid[1]
+    common = dict(head_dim=dim, grid_size=grid, num_special_tokens=special)
+    common["image_size"] = kwargs["image_size"]
+    frame_ctx = PEContext(
+        encoding, viewmats=kwargs["viewmats"], intrinsics=kwargs["intrinsics"], **common
+    )
+    expanded = per_token(kwargs, tokens)
+    token_ctx = PEContext(
+        encoding, viewmats=expanded["viewmats"], intrinsics=expanded["intrinsics"], **common
+    )
+    exact = dict(rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(token_ctx.attention(q, k, v), frame_ctx.attention(q, k, v), **exact)
+    rows = (batch * frames, q.shape[1], tokens, dim)
+    qf, kf, vf = (x.view(batch, -1, frames, tokens, dim).transpose(1, 2).reshape(rows)
+                  for x in (q, k, v))  # fmt: skip
+    torch.testing.assert_close(
+        token_ctx.frame_attention(qf, kf, vf), frame_ctx.frame_attention(qf, kf, vf), **exact
+    )
+
+
+def test_per_token_cameras_act_inside_a_frame():
+    """Different cameras for the tokens of one frame: frame attention is no longer RoPE only."""
+    shape = SHAPES[0]
+    q, k, v, kwargs = make_case(shape)
+    batch, frames, heads, grid, special, dim, image = shape
+    tokens = special + grid[0] * grid[1]
+    rotations = random_rotations(batch * frames * tokens, torch.Generator().manual_seed(5))
+    viewmats = make_extrinsics(
+        rotations, torch.randn(batch * frames * tokens, 3, dtype=torch.float64)
+    )
+    viewmats = viewmats.view(batch, frames, tokens, 4, 4)
+    rows = (batch * frames, heads, tokens, dim)
+    qf, kf, vf = (x.view(batch, heads, frames, tokens, dim).transpose(1, 2).reshape(rows)
+                  for x in (q, k, v))  # fmt: skip
+    common = dict(head_dim=dim, grid_size=grid, num_special_tokens=special)
+    rays = PEContext("prope", viewmats=viewmats, **common)  # no intrinsics: Kn = I
+    rope = PEContext("rope", **common)
+    assert (rays.frame_attention(qf, kf, vf) - rope.frame_attention(qf, kf, vf)).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="tokens_per_frame"):
+        PEContext("prope", viewmats=viewmats[:, :, 1:], **common)
+    with pytest.raises(ValueError, match="needs intrinsics"):
+        PEContext("prope", viewmats=viewmats[:, :, 0], **common)

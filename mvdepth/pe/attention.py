@@ -50,9 +50,10 @@ class _Affine:
     offset: Tensor | None = None
 
 
-def _broadcast(per_frame: Tensor) -> Tensor:
-    """``(B, S, ...)`` -> ``(B, 1, S, 1, ...)`` to broadcast over heads and tokens."""
-    return per_frame[:, None, :, None]
+def _broadcast(values: Tensor, per_token: bool) -> Tensor:
+    """``(B, S, ...)`` -> ``(B, 1, S, 1, ...)``, or per token ``(B, S, T, ...)`` ->
+    ``(B, 1, S, T, ...)``: to broadcast over heads (and tokens)."""
+    return values[:, None] if per_token else values[:, None, :, None]
 
 
 class _StreamTransforms:
@@ -102,9 +103,12 @@ def _apply_affine(x: Tensor, affine: _Affine, camera: CameraTerm) -> Tensor:
     """Apply a per-frame camera part to ``x (B, h, S, T, c)``; returns a new tensor."""
     B, h, S, T, c = x.shape
     if camera.kind != "tadd":
-        # One (T * c/4, 4) @ (4, 4) product per (batch, head, frame): few large matmuls.
-        blocks = x.reshape(B, h, S, T * (c // 4), 4)
-        return (blocks @ affine.right[:, :, :, 0]).view(B, h, S, T, c)
+        if affine.right.shape[3] == 1:
+            # Per frame: one (T * c/4, 4) @ (4, 4) product per (batch, head, frame).
+            blocks = x.reshape(B, h, S, T * (c // 4), 4)
+            return (blocks @ affine.right[:, :, :, 0]).view(B, h, S, T, c)
+        # Per token: one (c/4, 4) @ (4, 4) product per (batch, head, frame, token).
+        return (x.reshape(B, h, S, T, c // 4, 4) @ affine.right).view(B, h, S, T, c)
     out = x.clone()  # the trailing (c mod 6) dims pass through, as in the authors' code
     usable = c - c % 6
     blocks = x[..., :usable].unflatten(-1, (usable // 6, 6))
@@ -115,11 +119,19 @@ def _apply_affine(x: Tensor, affine: _Affine, camera: CameraTerm) -> Tensor:
 
 
 class _FrameCameras:
-    """Per-frame camera quantities, built once: ``Kn``, ``R``, ``t`` and their inverses."""
+    """Camera quantities per frame ``(B, S, ...)`` or per token ``(B, S, T, ...)``, built once:
+    ``Kn``, ``R``, ``t`` and their inverses (``Kn = I`` when no intrinsics are given)."""
 
-    def __init__(self, viewmats: Tensor, intrinsics: Tensor, image_size: tuple[int, int]):
+    def __init__(
+        self, viewmats: Tensor, intrinsics: Tensor | None, image_size: tuple[int, int] | None
+    ):
+        self.per_token = viewmats.ndim == 5
         self.rotation, self.translation = rotation_translation(viewmats)
-        self.kn = normalized_intrinsics(intrinsics, image_size)
+        if intrinsics is None:
+            eye = torch.eye(3, dtype=viewmats.dtype, device=viewmats.device)
+            self.kn = eye.expand(*viewmats.shape[:-2], 3, 3)
+        else:
+            self.kn = normalized_intrinsics(intrinsics, image_size)
         self.kn_inv = invert_intrinsics(self.kn)
 
     def linear(self, parts: str) -> tuple[Tensor, Tensor]:
@@ -158,8 +170,8 @@ class _FrameCameras:
         if camera.kind == "tadd":
             a, a_inv = self.linear(camera.parts)
             # Shapes (B, 1, S, 1, 3, 3) and (B, 1, S, 1, 1, 3) against 6-blocks (B, h, S, T, n, 3).
-            b = _broadcast(self.offset(camera.translation))[..., None, :]
-            a, a_inv = _broadcast(a), _broadcast(a_inv)
+            b = _broadcast(self.offset(camera.translation), self.per_token)[..., None, :]
+            a, a_inv = _broadcast(a, self.per_token), _broadcast(a_inv, self.per_token)
             if role == "qk":  # q_rot <- A^T q_rot, k_rot <- A^-1 k_rot, both trans - b
                 return _Affine(a, -b), _Affine(a_inv.transpose(-1, -2), -b)
             # v_rot <- A^-1 v_rot, v_trans - b; out_rot <- A out_rot, out_trans + b
@@ -173,7 +185,9 @@ class _FrameCameras:
         # v' = M^-1 v -> v @ M^-T; out' = M out -> out @ M^T.
         first = m if role == "qk" else m_inv.transpose(-1, -2)
         second = m_inv.transpose(-1, -2) if role == "qk" else m.transpose(-1, -2)
-        return _Affine(_broadcast(first)), _Affine(_broadcast(second))
+        return _Affine(_broadcast(first, self.per_token)), _Affine(
+            _broadcast(second, self.per_token)
+        )
 
 
 class PEContext:
@@ -183,9 +197,12 @@ class PEContext:
         encoding: a preset name (see :data:`mvdepth.pe.ENCODINGS`), a ``{"qk", "vo"}`` mapping or
             an :class:`~mvdepth.pe.spec.EncodingSpec`.
         head_dim: per-head dim ``D`` of the attention this context serves.
-        viewmats: ``(B, S, 4, 4)`` world-to-camera, OpenCV axes. Required when the encoding
-            uses cameras.
-        intrinsics: ``(B, S, 3, 3)`` in pixels of an image of size ``image_size``.
+        viewmats: ``(B, S, 4, 4)`` world-to-camera, OpenCV axes, one per frame; or one per
+            token ``(B, S, T, 4, 4)`` (e.g. UCPE's world-to-ray frames). Required when the
+            encoding uses cameras; per-frame cameras are the broadcast special case of
+            per-token ones (identical results).
+        intrinsics: ``(B, S, 3, 3)`` (or ``(B, S, T, 3, 3)``) in pixels of an image of size
+            ``image_size``; optional with per-token viewmats (then ``Kn = I``).
         image_size: ``(H, W)`` of the image the intrinsics refer to.
         grid_size: ``(h, w)`` patch grid of one frame.
         num_special_tokens: per-frame tokens before the patches (camera, registers); they use
@@ -223,27 +240,42 @@ class PEContext:
         self.tokens_per_frame = num_special_tokens + self.grid_size[0] * self.grid_size[1]
         self.num_frames: int | None = None
         self.batch_size: int | None = None
+        self.per_token_cameras = False
 
         dtype = dtype or _promote(None if viewmats is None else viewmats.dtype)
         cameras = None
         if self.spec.uses_cameras:
-            if viewmats is None or intrinsics is None or image_size is None:
+            if viewmats is None:
+                raise ValueError(f"encoding '{self.spec}' uses cameras: pass viewmats")
+            per_token = viewmats.ndim == 5
+            if (
+                viewmats.ndim not in (4, 5)
+                or viewmats.shape[-2:] != (4, 4)
+                or (per_token and viewmats.shape[2] != self.tokens_per_frame)
+            ):
                 raise ValueError(
-                    f"encoding '{self.spec}' uses cameras: pass viewmats, intrinsics and image_size"
+                    "viewmats must be (B, S, 4, 4) per frame or (B, S, T, 4, 4) per token with "
+                    f"T = tokens_per_frame = {self.tokens_per_frame}, got {tuple(viewmats.shape)}"
                 )
-            if viewmats.ndim != 4 or viewmats.shape[-2:] != (4, 4):
-                raise ValueError(f"viewmats must be (B, S, 4, 4), got {tuple(viewmats.shape)}")
-            image_size = _check_size(image_size, "image_size")
+            if not per_token and intrinsics is None:
+                raise ValueError(f"encoding '{self.spec}' needs intrinsics with per-frame viewmats")
+            if intrinsics is not None:
+                if image_size is None:
+                    raise ValueError("image_size is needed to normalise the intrinsics")
+                image_size = _check_size(image_size, "image_size")
             if validate:
                 validate_cameras(viewmats, intrinsics, extrinsics_name="viewmats")
-            elif intrinsics.shape != viewmats.shape[:-2] + (3, 3):
+            elif intrinsics is not None and intrinsics.shape != viewmats.shape[:-2] + (3, 3):
                 raise ValueError(
                     f"intrinsics must be {tuple(viewmats.shape[:-2]) + (3, 3)}, "
                     f"got {tuple(intrinsics.shape)}"
                 )
             self.batch_size, self.num_frames = viewmats.shape[:2]
+            self.per_token_cameras = per_token
             device = device or viewmats.device
-            cameras = _FrameCameras(viewmats.to(dtype), intrinsics.to(dtype), image_size)
+            cameras = _FrameCameras(
+                viewmats.to(dtype), None if intrinsics is None else intrinsics.to(dtype), image_size
+            )
         self.dtype = dtype
         self.device = torch.device(device or "cpu")
 
@@ -340,7 +372,8 @@ class PEContext:
             raise ValueError(
                 f"q has {rows} rows, expected batch x frames = {self.batch_size * self.num_frames}"
             )
-        if self.spec.camera_cancels_within_frame or self.num_frames is None:
+        cancels = self.spec.camera_cancels_within_frame and not self.per_token_cameras
+        if cancels or self.num_frames is None:
             return (lambda y: y.view(rows, h, 1, T, D)), (lambda y: y.view(rows, h, T, D)), False
         B, S = self.batch_size, self.num_frames
         return (
