@@ -148,3 +148,13 @@ def test_items_caps_every_validation_set():
         cfg = compose("train", overrides=["experiment=demo"])
     assert build_val_sets(cfg)["synthetic"][1] == 32
     assert build_val_sets(cfg, items=5)["synthetic"][1] == 5
+
+
+def test_validation_samples_do_not_depend_on_the_run_seed():
+    from mvdepth.eval.evaluate import build_val_sets
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        runs = [compose("train", overrides=["experiment=demo", f"seed={s}"]) for s in (0, 3)]
+    first, second = (build_val_sets(cfg)["synthetic"][0][0] for cfg in runs)
+    assert first["scene"] == second["scene"]
+    assert torch.equal(first["images"], second["images"])

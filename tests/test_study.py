@@ -55,7 +55,8 @@ def test_comparison_table_by_hand(tmp_path):
     std = np.std([0.9, 1.1], ddof=1)
     assert f"| rope | 2 | 1.0000 ± {std:.4f} | 0.9000 ± {std:.4f} | 200 | - |" in table
     # prope: final mean 0.6, best mean 0.6 at step 200 (first minimum), vs rope -0.4.
-    t = -0.4 / math.sqrt(np.var([0.7, 0.5], ddof=1) / 2 + np.var([0.9, 1.1], ddof=1) / 2)
+    diffs = np.array([0.7 - 0.9, 0.5 - 1.1])  # paired by seed
+    t = diffs.mean() / (diffs.std(ddof=1) / math.sqrt(2))
     assert (
         f"| prope | 2 | 0.6000 ± {np.std([0.7, 0.5], ddof=1):.4f} | 0.6000 ± 0.0000 | 200 |"
         in table

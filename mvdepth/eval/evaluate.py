@@ -32,15 +32,20 @@ normalisation with each sample's ``scale``."""
 
 
 def build_val_sets(cfg: DictConfig, items: int | None = None) -> dict[str, tuple]:
-    """``{label: (dataset, number of samples)}`` from ``cfg.data.val``; ``items`` caps each."""
+    """``{label: (dataset, number of samples)}`` from ``cfg.data.val``; ``items`` caps each.
+
+    Each set is built with its entry's ``seed`` (default 0), never the run's: every run of a
+    study is validated on the same samples."""
     out = {}
     for entry in cfg.data.get("val") or []:
         options = entry.get("options")
         options = {} if options is None else OmegaConf.to_container(options, resolve=True)
         size = tuple(entry.get("image_size") or (cfg.data.image_width, cfg.data.image_width))
+        # The same validation samples for every run: not the training seed (which would
+        # change the procedural scenes and sampled frames, and the 3-seed comparison with them).
         dataset = build_dataset(
             entry.name, entry.get("root"), "val", num_views=int(entry.num_views),
-            image_size=size, seed=int(cfg.seed), **options,
+            image_size=size, seed=int(entry.get("seed", 0)), **options,
         )  # fmt: skip
         count = len(dataset)
         for limit in (entry.get("items"), items):

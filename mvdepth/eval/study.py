@@ -187,7 +187,8 @@ def _eval_curve(run: RunSpec, metric: str) -> dict[int, float]:
 
 def comparison_table(runs: list[RunSpec], metric: str = "l1") -> str:
     """Markdown: per factor level, per PE, mean +- std over seeds at the final step and at
-    the best step (lowest mean over seeds), and the final difference to ``rope``."""
+    the best step (lowest mean over seeds), and the final difference to ``rope`` (paired by
+    seed)."""
     lines = []
     for group in sorted({r.group for r in runs}):
         members = [r for r in runs if r.group == group]
@@ -202,7 +203,7 @@ def comparison_table(runs: list[RunSpec], metric: str = "l1") -> str:
             f"| PE | seeds | final {metric} | best {metric} | best step | final vs rope |",
             "|---|---|---|---|---|---|",
         ]
-        rope = stats["rope"][1][:, -1] if "rope" in stats else None
+        rope = stats["rope"][1][:, -1] if "rope" in stats else None  # seeds in the same order
         for pe, (steps, values) in stats.items():  # values: (seeds, steps)
             ddof = 1 if len(values) > 1 else 0
             mean, std = values.mean(axis=0), values.std(axis=0, ddof=ddof)
@@ -217,12 +218,14 @@ def comparison_table(runs: list[RunSpec], metric: str = "l1") -> str:
 
 
 def _versus(values: np.ndarray, rope: np.ndarray | None) -> str:
-    """Mean difference to rope and Welch's t statistic (|t| > ~2.8 at 3 + 3 seeds is p < 0.05)."""
-    if rope is None:
+    """Mean difference to rope over the same seeds and the paired t statistic (runs of one seed
+    share their data stream, so pairing removes the seed-to-seed spread; with 3 seeds
+    |t| > 4.3 is p < 0.05)."""
+    if rope is None or len(rope) != len(values):
         return "-"
-    diff = values.mean() - rope.mean()
-    if len(values) < 2 or len(rope) < 2:
-        return f"{diff:+.4f}"
-    spread = math.sqrt(values.var(ddof=1) / len(values) + rope.var(ddof=1) / len(rope))
-    t = diff / spread if spread > 0 else float("inf") * np.sign(diff)
-    return f"{diff:+.4f} (t = {t:+.1f})"
+    diff = values - rope
+    if len(diff) < 2:
+        return f"{diff.mean():+.4f}"
+    spread = diff.std(ddof=1) / math.sqrt(len(diff))
+    t = diff.mean() / spread if spread > 0 else math.copysign(math.inf, diff.mean())
+    return f"{diff.mean():+.4f} (t = {t:+.1f})"
