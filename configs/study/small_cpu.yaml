@@ -11,3 +11,4 @@ factors:
     pan: [data.train.0.options.trajectory=pan, data.val.0.options.trajectory=pan]
     dolly: [data.train.0.options.trajectory=dolly, data.val.0.options.trajectory=dolly]
 metric: l1
+ema: 0  # 600-step runs: the paper's 0.95 per 1k iterations would only add lag

@@ -58,6 +58,8 @@ class Study:
     overrides: list[str] = field(default_factory=list)
     launch: list[str] = field(default_factory=lambda: [sys.executable, "-m", "mvdepth.train.cli"])
     metric: str = "l1"
+    ema: float = 0.95  # curve smoothing per ``ema_per`` iterations (the paper: 0.95 per 1k)
+    ema_per: int = 1000
     threads_per_run: int | None = None
 
     @classmethod
@@ -161,7 +163,9 @@ def run_study(
             members = [r.run_dir for r in done if r.group == group]
             label = group.replace("/", "_").replace("=", "-")
             stem = out / ("curves" if group == "all" else f"curves-{label}")
-            figures += plot_pe_curves(members, out=stem, metric=study.metric)
+            figures += plot_pe_curves(
+                members, out=stem, metric=study.metric, ema=study.ema, ema_per=study.ema_per
+            )
     (out / "table.md").write_text(table)
     return {"runs": len(runs), "failed": [str(r.run_dir) for r in failed], "figures": figures}
 
