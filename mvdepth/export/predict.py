@@ -88,7 +88,10 @@ def load_posed_views(cameras: str | Path, images: str | Path) -> list[PosedView]
                 f"{files[name]} is {image.shape[1]}x{image.shape[0]} but its camera in {cameras} "
                 f"is for {camera.size[1]}x{camera.size[0]}"
             )
-        views.append(PosedView(name, image, camera.extrinsics, camera.intrinsics))
+        # Writable copies: the readers hand out read-only arrays.
+        views.append(
+            PosedView(name, image, np.array(camera.extrinsics), np.array(camera.intrinsics))
+        )
     if not views:
         raise PredictInputError(f"no images found in {images}")
     return views
