@@ -31,12 +31,30 @@ def load_config(
     ``model`` and ``pe`` may also be paths to yaml files; overrides look like
     ``model.aggregator.depth=2`` or ``pe.vo=KR+2D``.
     """
-    if isinstance(overrides, str):
-        raise TypeError("overrides must be a sequence of 'key=value' strings, not one string")
     cfg = OmegaConf.create(
         {
             "model": OmegaConf.load(_group_file("model", model)),
             "pe": OmegaConf.load(_group_file("pe", pe)),
         }
     )
-    return OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+    return apply_overrides(cfg, overrides)
+
+
+def apply_overrides(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
+    """Apply ``key=value`` overrides in place (and return ``cfg``); keys may index lists
+    (``data.val.0.items=8``), values parse as in an OmegaConf dotlist (numbers, lists, null)."""
+    if isinstance(overrides, str):
+        raise TypeError("overrides must be a sequence of 'key=value' strings, not one string")
+    for override in overrides:
+        key, sep, value = override.partition("=")
+        if not sep:
+            raise ValueError(f"config override {override!r} is not key=value")
+        parsed = OmegaConf.from_dotlist([f"value={value}"])["value"]
+        OmegaConf.update(cfg, key, parsed, force_add=True)
+    return cfg
+
+
+def options_of(entry) -> dict:
+    """A config entry's ``options`` mapping as a plain dict (``{}`` when absent)."""
+    options = entry.get("options")
+    return {} if options is None else OmegaConf.to_container(options, resolve=True)

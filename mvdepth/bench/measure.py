@@ -12,7 +12,7 @@ import os
 import platform
 import statistics
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import torch
 
@@ -74,13 +74,6 @@ def time_call(
     return statistics.median(times)
 
 
-def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
-    """A GitHub-markdown table."""
-    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
 def device_description(device: torch.device) -> str:
     """E.g. ``cpu (x86_64, 2 threads)`` or ``cuda (NVIDIA H100 80GB HBM3)``."""
     if device.type == "cuda":
@@ -111,18 +104,6 @@ def machine_info(device: torch.device | str = "cpu") -> dict:
         info["cuda"] = torch.version.cuda
         info["gpu"] = torch.cuda.get_device_name(device)
     return info
-
-
-def report(
-    title: str, headers: Sequence[str], rows: Sequence[Sequence[object]], output=None
-) -> str:
-    """Print ``title`` and a markdown table; also write them to ``output`` if given."""
-    text = f"{title}, torch {torch.__version__}\n\n{markdown_table(headers, rows)}\n"
-    print(text)
-    if output:
-        with open(output, "w") as f:
-            f.write(text)
-    return text
 
 
 def random_cameras(

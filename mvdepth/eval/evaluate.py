@@ -18,12 +18,14 @@ from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tqdm.auto import tqdm
 
+from mvdepth.config import options_of
 from mvdepth.data import build_dataset, collate_views
 from mvdepth.eval.metrics import METRICS, Alignment, MetricMeans, depth_metrics
 from mvdepth.utils.io import append_jsonl, read_jsonl, write_text_atomic
+from mvdepth.utils.markdown import markdown_table
 
 UNITS = ("normalised", "dataset")
 """``normalised``: the camera-normalised scale the model predicts at (the paper's figure);
@@ -38,8 +40,7 @@ def build_val_sets(cfg: DictConfig, items: int | None = None) -> dict[str, tuple
     study is validated on the same samples."""
     out = {}
     for entry in cfg.data.get("val") or []:
-        options = entry.get("options")
-        options = {} if options is None else OmegaConf.to_container(options, resolve=True)
+        options = options_of(entry)
         size = tuple(entry.get("image_size") or (cfg.data.image_width, cfg.data.image_width))
         # The same validation samples for every run: not the training seed (which would
         # change the procedural scenes and sampled frames, and the 3-seed comparison with them).
@@ -199,14 +200,13 @@ def markdown_tables(rows: list[dict]) -> str:
             key=lambda r: (r["step"] is None, r["step"] or 0, r["checkpoint"]),
         )
         scale = "normalised scale" if unit == "normalised" else "dataset units"
-        parts.append(f"### {dataset} ({scale})\n")
+        cells = [
+            [_format(c) for c in (Path(r["checkpoint"]).name, r["step"], r["samples"])]
+            + [_format(r[m]) for m in METRICS]
+            for r in group
+        ]
         header = ("checkpoint", "step", "samples") + METRICS
-        parts.append("| " + " | ".join(header) + " |")
-        parts.append("|" + "---|" * len(header))
-        for r in group:
-            cells = [Path(r["checkpoint"]).name, r["step"], r["samples"]] + [r[m] for m in METRICS]
-            parts.append("| " + " | ".join(_format(c) for c in cells) + " |")
-        parts.append("")
+        parts += [f"### {dataset} ({scale})\n", markdown_table(header, cells), ""]
     return "\n".join(parts)
 
 

@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from mvdepth.config import CONFIG_DIR
+from mvdepth.config import CONFIG_DIR, apply_overrides
 from mvdepth.eval.evaluate import evaluate_checkpoints
 from mvdepth.train.checkpoint import list_checkpoints
+from mvdepth.utils.markdown import markdown_table
 
 STUDY_DIR = CONFIG_DIR / "study"
 
@@ -72,8 +73,7 @@ class Study:
             known = sorted(p.stem for p in STUDY_DIR.glob("*.yaml"))
             raise FileNotFoundError(f"study preset {preset!r} not found; known: {known}")
         cfg = OmegaConf.load(path)
-        if overrides:
-            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+        apply_overrides(cfg, overrides)
         data = OmegaConf.to_container(cfg, resolve=True)
         data.setdefault("name", path.stem)
         missing = {"experiment", "pes", "seeds"} - set(data)
@@ -202,22 +202,19 @@ def comparison_table(runs: list[RunSpec], metric: str = "l1") -> str:
             if curves:
                 steps = sorted(set.intersection(*(set(c) for c in curves)))
                 stats[pe] = (steps, np.array([[c[s] for s in steps] for c in curves]))
-        lines += [
-            f"### {group}\n",
-            f"| PE | seeds | final {metric} | best {metric} | best step | final vs rope |",
-            "|---|---|---|---|---|---|",
-        ]
         rope = stats["rope"][1][:, -1] if "rope" in stats else None  # seeds in the same order
+        rows = []
         for pe, (steps, values) in stats.items():  # values: (seeds, steps)
             ddof = 1 if len(values) > 1 else 0
             mean, std = values.mean(axis=0), values.std(axis=0, ddof=ddof)
             best = int(np.argmin(mean))
             versus = "-" if pe == "rope" else _versus(values[:, -1], rope)
-            lines.append(
-                f"| {pe} | {len(values)} | {mean[-1]:.4f} ± {std[-1]:.4f} | "
-                f"{mean[best]:.4f} ± {std[best]:.4f} | {steps[best]} | {versus} |"
-            )
-        lines.append("")
+            rows.append([
+                pe, len(values), f"{mean[-1]:.4f} ± {std[-1]:.4f}",
+                f"{mean[best]:.4f} ± {std[best]:.4f}", steps[best], versus,
+            ])  # fmt: skip
+        headers = ["PE", "seeds", f"final {metric}", f"best {metric}", "best step", "final vs rope"]
+        lines += [f"### {group}\n", markdown_table(headers, rows), ""]
     return "\n".join(lines)
 
 

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from mvdepth.utils.io import atomic_path
@@ -111,7 +110,8 @@ def load_model(path: str | Path, overrides: list[str] | tuple[str, ...] = ()):
     finished, else its newest checkpoint). ``overrides``: ``key=value`` config changes, e.g.
     ``model.backbone.weights=/new/place/dinov2.pth`` after moving files.
     """
-    from mvdepth.model.backbone import load_state_dict_file
+    from mvdepth.config import apply_overrides
+    from mvdepth.model.build import load_model_weights
 
     path = Path(path)
     if path.is_dir():
@@ -126,26 +126,15 @@ def load_model(path: str | Path, overrides: list[str] | tuple[str, ...] = ()):
         state = torch.load(path, map_location="cpu", weights_only=False)
         if not isinstance(state, dict) or "model" not in state or "config" not in state:
             raise ValueError(f"{path} is not an mvdepth training checkpoint")
-        cfg, weights, step = OmegaConf.create(state["config"]), state["model"], state["step"]
+        cfg, step = OmegaConf.create(state["config"]), state["step"]
     else:
         config = path.parent / "config.yaml"
         if not config.is_file():
             raise FileNotFoundError(f"{path}: the run's config.yaml is not beside it ({config})")
-        cfg, weights, step = OmegaConf.load(config), load_state_dict_file(path), None
-    for override in overrides:
-        key, sep, value = override.partition("=")
-        if not sep:
-            raise ValueError(f"config override {override!r} is not key=value")
-        # key may index lists (data.val.0.items); values are YAML (numbers, lists, null).
-        OmegaConf.update(cfg, key, yaml.safe_load(value), force_add=True)
-    model = seeded_model(cfg)
+        cfg, step = OmegaConf.load(config), None
+    model = seeded_model(apply_overrides(cfg, overrides))
     if path.suffix == ".pt":
-        load_trainable_weights(model, weights, path)
+        load_trainable_weights(model, state["model"], path)
     else:
-        missing, unexpected = model.load_state_dict(weights, strict=False)
-        if missing or unexpected:
-            raise RuntimeError(
-                f"{path} does not match this model: missing {missing[:5]}, unexpected "
-                f"{unexpected[:5]}"
-            )
+        load_model_weights(model, path)  # all weights, strictly
     return model.eval(), cfg, step

@@ -110,14 +110,14 @@ class DepthLoss:
         count = valid.sum().clamp(min=1)
         error = (safe_depth - safe_target).abs().clamp(max=HARD_MAX)
         l1 = (error * valid).sum() / count
-        flat = (valid.flatten(0, 1), safe_depth.flatten(0, 1), safe_target.flatten(0, 1))
-        conf_flat = None
+        gradient_conf = None
         if self.confidence:
             safe_conf = torch.where(valid, confidence.float(), torch.ones_like(depth))
-            conf_flat = safe_conf.flatten(0, 1) if self.gradient_confidence else None
+            gradient_conf = safe_conf.flatten(0, 1) if self.gradient_confidence else None
+        # Per view: (B, S, H, W) -> (B * S, H, W).
         gradient = multi_scale_gradient_loss(
-            flat[1], flat[2], flat[0], self.scales, confidence=conf_flat,
-            gamma=self.gamma, alpha=self.alpha,
+            safe_depth.flatten(0, 1), safe_target.flatten(0, 1), valid.flatten(0, 1),
+            self.scales, confidence=gradient_conf, gamma=self.gamma, alpha=self.alpha,
         )  # fmt: skip
         terms = {"l1": l1, "gradient": gradient}
         if self.confidence:

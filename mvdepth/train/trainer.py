@@ -27,6 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
+from mvdepth.config import options_of
 from mvdepth.data import DynamicBatchSampler, MixtureDataset, build_dataset, collate_views
 from mvdepth.eval.evaluate import build_val_sets, evaluate_dataset
 from mvdepth.geometry import validate_cameras
@@ -50,18 +51,13 @@ class NonFiniteError(RuntimeError):
     """Too many steps in a row had a non-finite loss or gradient."""
 
 
-def _options(entry) -> dict:
-    options = entry.get("options")
-    return {} if options is None else OmegaConf.to_container(options, resolve=True)
-
-
 def build_train_data(cfg: DictConfig, rank: int, world_size: int):
     """The training mixture and its dynamic batch sampler from ``cfg.data``."""
     data = cfg.data
     width = int(data.image_width)
     datasets, weights = [], []
     for entry in data.train:
-        options = _options(entry)
+        options = options_of(entry)
         datasets.append(
             build_dataset(
                 entry.name,
