@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 from conftest import random_cameras, random_qkv, random_rotations
 
-from mvdepth.geometry import make_extrinsics, normalized_intrinsics
+from mvdepth.geometry import make_extrinsics, normalized_intrinsics, resize_intrinsics
 from mvdepth.pe import (
     ENCODINGS,
     PEContext,
@@ -15,8 +15,10 @@ from mvdepth.pe import (
     grid_positions,
     multiview_attention,
     naive_multiview_attention,
+    resolve_encoding,
     rope_tables,
 )
+from mvdepth.pe.rays import patch_directions, world_to_ray
 
 # (batch, frames, heads, grid (h, w), special tokens, head dim, image (H, W))
 SHAPES = [
@@ -42,6 +44,18 @@ ABLATIONS = (
         {"qk": "dual(Rt)", "vo": "dual(KRt)"},
     ]
 )
+# Ray-space options beyond the presets: grid RoPE on ray frames (UCPE's released pipeline),
+# scaled angles, angle RoPE with per-frame cameras or alone.
+RAY_OPTIONS = [
+    {"qk": "Rt+2D", "vo": "Rt+2D", "cameras": "ray"},
+    {"qk": "dual(Rt)+2D", "vo": "tadd(R,t)+2D", "cameras": "ray", "rope_positions": "angles",
+     "angle_scale": 3.0},
+    {"qk": "KRt+2D", "vo": "KRt+2D", "rope_positions": "angles"},
+    {"qk": "2D", "vo": "none", "rope_positions": "angles", "angle_scale": 20.0},
+]  # fmt: skip
+# The presets whose cameras are per frame (the ray presets build per-token frames themselves).
+FRAME_PRESETS = [name for name in ENCODINGS if not resolve_encoding(name).per_token]
+UCPE = ["ucpe", "ucpe_dual", "ucpe_tadd"]
 
 
 def make_case(shape, seed=0, dtype=torch.float64):
@@ -60,7 +74,7 @@ def make_case(shape, seed=0, dtype=torch.float64):
 
 
 @pytest.mark.parametrize("shape", SHAPES, ids=lambda s: f"D{s[5]}-S{s[1]}-sp{s[4]}")
-@pytest.mark.parametrize("encoding", list(ENCODINGS) + ABLATIONS, ids=str)
+@pytest.mark.parametrize("encoding", list(ENCODINGS) + ABLATIONS + RAY_OPTIONS, ids=str)
 def test_fast_equals_naive(encoding, shape):
     q, k, v, kwargs = make_case(shape)
     fast = multiview_attention(q, k, v, encoding=encoding, **kwargs)
@@ -70,9 +84,11 @@ def test_fast_equals_naive(encoding, shape):
 
 
 def test_cameras_change_the_output():
-    """Guard against a vacuous comparison: camera presets differ from rope and from each other."""
+    """Guard against a vacuous comparison: camera presets differ from rope and from each other
+    (but plucker's attention is rope's: its cameras enter the tokens)."""
     q, k, v, kwargs = make_case(SHAPES[0])
     outs = {name: multiview_attention(q, k, v, encoding=name, **kwargs) for name in ENCODINGS}
+    assert torch.equal(outs.pop("plucker"), outs["rope"])
     names = list(outs)
     for i, a in enumerate(names):
         for b in names[i + 1 :]:
@@ -115,7 +131,7 @@ def test_global_rigid_change_of_world(encoding):
     torch.testing.assert_close(scores_of(ctx, q, k, v), scores_of(ctx_moved, q, k, v))
     out = ctx.attention(q, k, v)
     out_moved = ctx_moved.attention(q, k, v)
-    if encoding == "dppe_tadd":
+    if encoding in ("dppe_tadd", "ucpe_tadd"):
         # tAdd's translation bias Kn_i t_i - Kn_j t_j is not invariant to a world translation...
         assert (out - out_moved).abs().max() > 1e-3
         # ...but it is to a rotation about the world origin.
@@ -307,7 +323,7 @@ def test_frame_attention_equals_per_frame_attention(encoding):
             torch.testing.assert_close(out[b, s], expected[0], rtol=1e-10, atol=1e-10)
 
 
-@pytest.mark.parametrize("encoding", ["prope", "dppe_tadd", "dppe_dual"])
+@pytest.mark.parametrize("encoding", ["prope", "dppe_tadd", "dppe_dual", *UCPE])
 def test_permuting_frames_permutes_outputs(encoding):
     q, k, v, kwargs = make_case(SHAPES[0])
     B, h, N, D = q.shape
@@ -326,7 +342,7 @@ def test_permuting_frames_permutes_outputs(encoding):
 
 @pytest.mark.parametrize(
     "encoding",
-    ["gta", "prope", "dppe_tadd", "dppe_dual", {"qk": "tadd+2D", "vo": "dual(Rt)"}],
+    ["gta", "prope", "dppe_tadd", "dppe_dual", {"qk": "tadd+2D", "vo": "dual(Rt)"}, *UCPE],
     ids=str,
 )
 def test_gradcheck(encoding):
@@ -438,7 +454,7 @@ def per_token(kwargs, tokens_per_frame):
 
 
 @pytest.mark.parametrize("shape", SHAPES, ids=lambda s: f"D{s[5]}-S{s[1]}-sp{s[4]}")
-@pytest.mark.parametrize("encoding", list(ENCODINGS) + ABLATIONS[-4:], ids=str)
+@pytest.mark.parametrize("encoding", FRAME_PRESETS + ABLATIONS[-4:], ids=str)
 def test_per_frame_cameras_are_per_token_cameras_broadcast(encoding, shape):
     q, k, v, kwargs = make_case(shape)
     batch, frames, _, grid, special, dim, _ = shape
@@ -484,3 +500,69 @@ def test_per_token_cameras_act_inside_a_frame():
         PEContext("prope", viewmats=viewmats[:, :, 1:], **common)
     with pytest.raises(ValueError, match="needs intrinsics"):
         PEContext("prope", viewmats=viewmats[:, :, 0], **common)
+
+
+def test_ray_cameras_are_per_token_world_to_ray_frames():
+    """cameras=ray is exactly the per-token path fed with UCPE's world-to-ray frames."""
+    q, k, v, kwargs = make_case(SHAPES[0])
+    grid, image, special = kwargs["grid_size"], kwargs["image_size"], kwargs["num_special_tokens"]
+    common = dict(head_dim=q.shape[-1], grid_size=grid, num_special_tokens=special)
+    directions = patch_directions(kwargs["intrinsics"], image, grid, special)
+    frames = world_to_ray(kwargs["viewmats"], directions)
+    for vo in ("Rt+2D", "dual(Rt)+2D", "tadd(R,t)+2D"):
+        explicit = PEContext({"qk": "Rt+2D", "vo": vo}, viewmats=frames, **common)
+        ray = PEContext(
+            {"qk": "Rt+2D", "vo": vo, "cameras": "ray"},
+            viewmats=kwargs["viewmats"],
+            intrinsics=kwargs["intrinsics"],
+            image_size=image,
+            **common,
+        )
+        exact = dict(rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(ray.attention(q, k, v), explicit.attention(q, k, v), **exact)
+    with pytest.raises(ValueError, match="builds token rays"):
+        PEContext("ucpe", viewmats=frames, intrinsics=None, **common)
+
+
+@pytest.mark.parametrize("encoding", UCPE)
+def test_ray_frames_of_one_camera_share_its_centre(encoding):
+    """Inside a frame all rays start at the camera centre: moving the centres leaves ucpe's and
+    ucpe_dual's frame attention unchanged (relative frames are pure rotations), not tAdd's
+    (b_i - b_j = -(R_i - R_j) c), and it changes global attention for all three."""
+    q, k, v, kwargs = make_case(SHAPES[0])
+    B, h, N, D = q.shape
+    S, T = 3, 7
+    moved = kwargs["viewmats"].clone()
+    moved[..., :3, 3] += torch.randn(B, S, 3, generator=torch.Generator().manual_seed(3)).double()
+    ctx = PEContext(encoding, head_dim=D, **kwargs)
+    ctx_moved = PEContext(encoding, head_dim=D, **dict(kwargs, viewmats=moved))
+
+    def frames(x):
+        return x.view(B, h, S, T, D).transpose(1, 2).reshape(B * S, h, T, D)
+
+    qf, kf, vf = frames(q), frames(k), frames(v)
+    frame_diff = (ctx.frame_attention(qf, kf, vf) - ctx_moved.frame_attention(qf, kf, vf)).abs()
+    if encoding == "ucpe_tadd":
+        assert frame_diff.max() > 1e-3
+    else:
+        assert frame_diff.max() < 1e-12
+    assert (ctx.attention(q, k, v) - ctx_moved.attention(q, k, v)).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("encoding", UCPE)
+def test_ray_encodings_are_unchanged_by_resizing_the_images(encoding):
+    """The rays through the patch centres stay the same when the images and their intrinsics
+    are resized together (pixel centres map as u' = (u + 1/2) s - 1/2)."""
+    q, k, v, kwargs = make_case(SHAPES[0])
+    (height, width), new = kwargs["image_size"], (14, 84)
+    resized = dict(
+        kwargs,
+        intrinsics=resize_intrinsics(kwargs["intrinsics"], (height, width), new),
+        image_size=new,
+    )
+    out = multiview_attention(q, k, v, encoding=encoding, **kwargs)
+    torch.testing.assert_close(
+        multiview_attention(q, k, v, encoding=encoding, **resized), out, rtol=1e-10, atol=1e-10
+    )
+    swapped = dict(kwargs, image_size=(width, height))
+    assert (multiview_attention(q, k, v, encoding=encoding, **swapped) - out).abs().max() > 1e-3

@@ -5,7 +5,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from mvdepth.pe import PEContext, grid_positions, multiview_attention
+from mvdepth.pe import PRESETS, PEContext, grid_positions, multiview_attention
+from mvdepth.pe.rays import patch_directions, ray_angles, world_to_ray
 
 GOLDEN = torch.load(Path(__file__).parent / "data" / "pe_golden.pt", weights_only=True)
 
@@ -46,3 +47,30 @@ def test_rope_matches_vggt_reference_code():
     torch.testing.assert_close(
         context.attention(q, k, v), case["attention_out"], rtol=1e-6, atol=1e-6
     )
+
+
+def test_ray_frames_and_angles_match_ucpe_reference_code():
+    case = GOLDEN["ucpe"]
+    (h, w), S = case["grid_size"], case["viewmats"].shape[1]
+    directions = patch_directions(case["intrinsics"], tuple(case["image_size"]), (h, w))
+    torch.testing.assert_close(directions, case["directions"].reshape(1, S, h * w, 3))
+    frames = world_to_ray(case["viewmats"], directions)
+    torch.testing.assert_close(frames, case["raymats"].reshape(1, S, h * w, 4, 4))
+    torch.testing.assert_close(ray_angles(directions), case["angles"].reshape(1, S, h * w, 2))
+
+
+@pytest.mark.parametrize("index", range(3))
+def test_ucpe_matches_ucpe_reference_code(index):
+    """UCPE's per-token PRoPE (no K) on its world-to-ray frames with angle RoPE coefficients,
+    every output dim (the RoPE sign and axis order are mapped in the generator, see README)."""
+    case, run = GOLDEN["ucpe"], GOLDEN["ucpe"]["cases"][index]
+    context = PEContext(
+        {**PRESETS["ucpe"], "angle_scale": run["angle_scale"]},
+        head_dim=run["head_dim"],
+        grid_size=tuple(case["grid_size"]),
+        viewmats=case["viewmats"],
+        intrinsics=case["intrinsics"],
+        image_size=tuple(case["image_size"]),
+    )
+    out = context.attention(run["q"], run["k"], run["v"])
+    torch.testing.assert_close(out, run["out"], rtol=1e-10, atol=1e-10)

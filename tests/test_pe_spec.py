@@ -5,6 +5,7 @@ from mvdepth.pe import ENCODINGS, PRESETS, CameraTerm, StreamSpec, parse_stream,
 
 def test_presets_are_the_documented_names():
     assert set(ENCODINGS) >= {"none", "rope", "gta", "prope", "dppe_tadd", "dppe_dual"}
+    assert set(ENCODINGS) >= {"plucker", "ucpe", "ucpe_dual", "ucpe_tadd"}
     assert set(ENCODINGS) == set(PRESETS)
 
 
@@ -48,8 +49,10 @@ def test_resolve_encoding_forms_agree():
     assert resolve_encoding({"name": "prope"}).name == "prope"
     with pytest.raises(ValueError, match="unknown encoding"):
         resolve_encoding("propee")
-    with pytest.raises(ValueError, match="exactly the keys qk and vo"):
+    with pytest.raises(ValueError, match="needs the keys qk and vo"):
         resolve_encoding({"qk": "P"})
+    with pytest.raises(ValueError, match="needs the keys qk and vo"):
+        resolve_encoding({"qk": "P", "vo": "P", "camera": "ray"})  # a typo of an option
 
 
 def test_ablation_grid_is_expressible():
@@ -78,5 +81,46 @@ def test_layout_and_head_dim_checks():
 
 
 def test_camera_cancels_within_frame():
-    assert all(resolve_encoding(name).camera_cancels_within_frame for name in ENCODINGS)
+    for name in ENCODINGS:
+        spec = resolve_encoding(name)
+        assert spec.camera_cancels_within_frame == (spec.cameras == "frame"), name
     assert not resolve_encoding({"qk": "tadd+2D", "vo": "none"}).camera_cancels_within_frame
+
+
+def test_ray_space_presets():
+    ucpe, dual, tadd = (resolve_encoding(n) for n in ("ucpe", "ucpe_dual", "ucpe_tadd"))
+    assert all(s.cameras == "ray" and s.rope_positions == "angles" for s in (ucpe, dual, tadd))
+    assert (str(ucpe.qk), str(ucpe.vo)) == ("Rt+2D", "Rt+2D")  # PRoPE's streams, no K
+    assert (str(dual.qk), str(dual.vo)) == ("dual(Rt)+2D", "dual(Rt)+2D")
+    assert (str(tadd.qk), str(tadd.vo)) == ("Rt+2D", "tadd(R,t)+2D")
+    plucker = resolve_encoding("plucker")
+    assert plucker.ray_map == "plucker" and (plucker.qk, plucker.vo) == (
+        resolve_encoding("rope").qk,
+        resolve_encoding("rope").vo,
+    )
+    assert not plucker.uses_cameras  # its cameras enter the tokens, not the attention
+
+
+def test_options_round_trip_and_reject_bad_values():
+    spec = resolve_encoding(
+        {"qk": "Rt+2D", "vo": "tadd(R,t)", "cameras": "ray", "rope_positions": "angles",
+         "angle_scale": "2.5"}
+    )  # fmt: skip
+    assert spec.angle_scale == 2.5
+    assert str(spec) == "qk=Rt+2D;vo=tadd(R,t);cameras=ray;rope_positions=angles;angle_scale=2.5"
+    assert resolve_encoding(str(spec)) == spec
+    assert str(resolve_encoding({"qk": "2D", "vo": "none"})) == "qk=2D;vo=none"
+    bad = [
+        ({"cameras": "rays"}, "cameras='rays'"),
+        ({"rope_positions": "angle"}, "rope_positions='angle'"),
+        ({"ray_map": "plücker"}, "ray_map"),
+        ({"angle_scale": "-1"}, "angle_scale must be a positive"),
+        ({"angle_scale": "big"}, "angle_scale must be a number"),
+        ({"cameras": "ray", "qk": "KRt+2D"}, "names K"),
+        ({"cameras": "ray", "vo": "tadd(R,Kt)"}, "names K"),
+        ({"cameras": "ray", "qk": "2D", "vo": "none"}, "needs a camera term"),
+        ({"rope_positions": "angles", "qk": "Rt", "vo": "Rt"}, "needs a 2D term"),
+    ]
+    for options, message in bad:
+        with pytest.raises(ValueError, match=message):
+            resolve_encoding({"qk": "Rt+2D", "vo": "Rt+2D", **options})

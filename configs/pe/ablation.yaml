@@ -3,6 +3,12 @@
 #   pe.qk=2D pe.vo=P            (Tables 1-2: qk, vo in {none, 2D, P, P+2D})
 # Syntax: terms joined by "+": none | 2D | KRt (=P) | Rt | KR | Kt | K | R | t | dual(<parts>)
 # | tadd | tadd(<KR|R>,<Kt|t>). See mvdepth/pe/spec.py.
+# Options: cameras frame|ray (UCPE's per-token ray frames; no K terms), rope_positions
+# grid|angles (RoPE on ray elevation/azimuth x angle_scale), ray_map none|plucker|camray.
 name: ""
 qk: P+2D
 vo: P+2D
+cameras: frame
+rope_positions: grid
+angle_scale: 1.0
+ray_map: none

@@ -34,6 +34,7 @@ from mvdepth.geometry.camera import (
     rotation_translation,
     validate_cameras,
 )
+from mvdepth.pe.rays import patch_directions, ray_angles, world_to_ray
 from mvdepth.pe.rope import ROPE_BASE, add_rotated_, grid_positions, rope_tables
 from mvdepth.pe.spec import CameraTerm, EncodingSpec, StreamSpec, resolve_encoding
 
@@ -72,8 +73,8 @@ class _StreamTransforms:
         self.camera_dims, self.rope_dims = stream.layout(head_dim)
         if self.rope_dims:  # layout: camera dims [0:c], RoPE dims [c:D]
             cos, self.sin = rope
-            ones = torch.ones(cos.shape[0], self.camera_dims, dtype=cos.dtype, device=cos.device)
-            self.cos = torch.cat([ones, cos], dim=-1)  # (T, D): camera dims are multiplied by 1
+            ones = cos.new_ones(*cos.shape[:-1], self.camera_dims)
+            self.cos = torch.cat([ones, cos], dim=-1)  # (..., T, D): camera dims multiplied by 1
         self.first: _Affine | None = None  # applied to q (qk) or v (vo)
         self.second: _Affine | None = None  # applied to k (qk) or out (vo)
         if stream.camera is not None and cameras is not None:
@@ -100,22 +101,35 @@ class _StreamTransforms:
 
 
 def _apply_affine(x: Tensor, affine: _Affine, camera: CameraTerm) -> Tensor:
-    """Apply a per-frame camera part to ``x (B, h, S, T, c)``; returns a new tensor."""
+    """Apply a per-frame or per-token camera part to ``x (B, h, S, T, c)``; returns a new
+    tensor."""
     B, h, S, T, c = x.shape
+    per_token = affine.right.shape[3] != 1
     if camera.kind != "tadd":
-        if affine.right.shape[3] == 1:
+        if not per_token:
             # Per frame: one (T * c/4, 4) @ (4, 4) product per (batch, head, frame).
             blocks = x.reshape(B, h, S, T * (c // 4), 4)
             return (blocks @ affine.right[:, :, :, 0]).view(B, h, S, T, c)
-        # Per token: one (c/4, 4) @ (4, 4) product per (batch, head, frame, token).
-        return (x.reshape(B, h, S, T, c // 4, 4) @ affine.right).view(B, h, S, T, c)
+        return _per_token_product(x.reshape(B, h, S, T, c // 4, 4), affine.right).view_as(x)
     out = x.clone()  # the trailing (c mod 6) dims pass through, as in the authors' code
     usable = c - c % 6
     blocks = x[..., :usable].unflatten(-1, (usable // 6, 6))
     out_blocks = out[..., :usable].unflatten(-1, (usable // 6, 6))
-    out_blocks[..., :3] = blocks[..., :3] @ affine.right
+    if per_token:
+        out_blocks[..., :3] = _per_token_product(blocks[..., :3], affine.right)
+    else:
+        out_blocks[..., :3] = blocks[..., :3] @ affine.right
     out_blocks[..., 3:] += affine.offset
     return out
+
+
+def _per_token_product(blocks: Tensor, right: Tensor) -> Tensor:
+    """``blocks (B, h, S, T, n, k) @ right (B, 1, S, T, k, k)`` per token.
+
+    As one batched product per token over all heads and blocks (``(h n, k) @ (k, k)``), which is
+    several times faster than broadcasting the ``(k, k)`` matrices over the heads.
+    """
+    return torch.einsum("bhstnj,bstji->bhstni", blocks, right[:, 0])
 
 
 class _FrameCameras:
@@ -198,11 +212,14 @@ class PEContext:
             an :class:`~mvdepth.pe.spec.EncodingSpec`.
         head_dim: per-head dim ``D`` of the attention this context serves.
         viewmats: ``(B, S, 4, 4)`` world-to-camera, OpenCV axes, one per frame; or one per
-            token ``(B, S, T, 4, 4)`` (e.g. UCPE's world-to-ray frames). Required when the
-            encoding uses cameras; per-frame cameras are the broadcast special case of
-            per-token ones (identical results).
+            token ``(B, S, T, 4, 4)`` (any per-token frames). Required when the encoding uses
+            cameras; per-frame cameras are the broadcast special case of per-token ones
+            (identical results). With the option ``cameras=ray`` (UCPE) pass per-frame cameras:
+            the context turns them into world-to-ray frames, one per token
+            (:func:`mvdepth.pe.rays.world_to_ray`).
         intrinsics: ``(B, S, 3, 3)`` (or ``(B, S, T, 3, 3)``) in pixels of an image of size
-            ``image_size``; optional with per-token viewmats (then ``Kn = I``).
+            ``image_size``; optional with per-token viewmats (then ``Kn = I``); needed for the
+            ray options (``cameras=ray``, ``rope_positions=angles``).
         image_size: ``(H, W)`` of the image the intrinsics refer to.
         grid_size: ``(h, w)`` patch grid of one frame.
         num_special_tokens: per-frame tokens before the patches (camera, registers); they use
@@ -241,6 +258,7 @@ class PEContext:
         self.num_frames: int | None = None
         self.batch_size: int | None = None
         self.per_token_cameras = False
+        positions: Tensor = grid_positions(self.grid_size, num_special_tokens)  # (T, 2)
 
         dtype = dtype or _promote(None if viewmats is None else viewmats.dtype)
         cameras = None
@@ -259,6 +277,11 @@ class PEContext:
                 )
             if not per_token and intrinsics is None:
                 raise ValueError(f"encoding '{self.spec}' needs intrinsics with per-frame viewmats")
+            if self.spec.per_token and (per_token or intrinsics is None):
+                raise ValueError(
+                    f"encoding '{self.spec}' builds token rays: pass per-frame viewmats "
+                    "(B, S, 4, 4) and intrinsics (B, S, 3, 3)"
+                )
             if intrinsics is not None:
                 if image_size is None:
                     raise ValueError("image_size is needed to normalise the intrinsics")
@@ -271,20 +294,34 @@ class PEContext:
                     f"got {tuple(intrinsics.shape)}"
                 )
             self.batch_size, self.num_frames = viewmats.shape[:2]
-            self.per_token_cameras = per_token
             device = device or viewmats.device
-            cameras = _FrameCameras(
-                viewmats.to(dtype), None if intrinsics is None else intrinsics.to(dtype), image_size
-            )
+            viewmats = viewmats.to(dtype)
+            intrinsics = None if intrinsics is None else intrinsics.to(dtype)
+            if self.spec.per_token:
+                directions = patch_directions(
+                    intrinsics, image_size, self.grid_size, num_special_tokens
+                )  # (B, S, T, 3)
+                if self.spec.cameras == "ray":  # UCPE: rigid ray frames, no intrinsics
+                    viewmats, intrinsics = world_to_ray(viewmats, directions), None
+                if self.spec.rope_positions == "angles":  # (y, x) = (elevation, azimuth)
+                    positions = ray_angles(directions).flip(-1) * self.spec.angle_scale
+            self.per_token_cameras = viewmats.ndim == 5
+            cameras = _FrameCameras(viewmats, intrinsics, image_size)
         self.dtype = dtype
         self.device = torch.device(device or "cpu")
+        # Whether tokens of one frame differ in camera or RoPE position (frame attention then
+        # needs the frames' cameras).
+        self.per_token = self.per_token_cameras or positions.ndim == 4
 
-        positions = grid_positions(self.grid_size, num_special_tokens, device=self.device)
+        positions = positions.to(self.device)
         tables: dict[int, tuple[Tensor, Tensor]] = {}
         for stream in (self.spec.qk, self.spec.vo):
             dims = stream.layout(head_dim)[1]
             if dims and dims not in tables:
-                tables[dims] = rope_tables(positions, dims, base=ROPE_BASE, dtype=dtype)
+                cos, sin = rope_tables(positions, dims, base=ROPE_BASE, dtype=dtype)
+                if positions.ndim == 4:  # per token (B, S, T, .) -> (B, 1, S, T, .)
+                    cos, sin = _broadcast(cos, True), _broadcast(sin, True)
+                tables[dims] = cos, sin
         self.qk = _StreamTransforms(
             self.spec.qk, "qk", head_dim, cameras, tables.get(self.spec.qk.layout(head_dim)[1])
         )
@@ -372,7 +409,7 @@ class PEContext:
             raise ValueError(
                 f"q has {rows} rows, expected batch x frames = {self.batch_size * self.num_frames}"
             )
-        cancels = self.spec.camera_cancels_within_frame and not self.per_token_cameras
+        cancels = self.spec.camera_cancels_within_frame and not self.per_token
         if cancels or self.num_frames is None:
             return (lambda y: y.view(rows, h, 1, T, D)), (lambda y: y.view(rows, h, T, D)), False
         B, S = self.batch_size, self.num_frames

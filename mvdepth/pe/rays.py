@@ -1,11 +1,17 @@
-"""Token rays for ray-space encodings (UCPE): the ray through each patch centre, its local
-world-to-ray frame, and its angles.
+"""Rays for the ray-space encodings: the ray through each patch centre with its local
+world-to-ray frame and angles (UCPE), and per-pixel Plücker ray maps.
 
 Conventions: OpenCV cameras (world-to-camera extrinsics, pixel intrinsics, pixel centres at
-integers); the patch at grid (row r, col c) of size 14 has its centre at pixel
-``(14 c + 6.5, 14 r + 6.5)``; special tokens (camera, registers) take the optical axis.
+integers). A frame of ``H x W`` pixels is cut into an ``h x w`` patch grid with strides
+``H / h`` and ``W / w``; the patch at grid (row r, col c) has its centre at pixel
+``((c + 1/2) W/w - 1/2, (r + 1/2) H/h - 1/2)``, i.e. ``(14 c + 6.5, 14 r + 6.5)`` for 14-pixel
+patches; special tokens (camera, registers) take the optical axis.
 The ray frame follows UCPE's ``world_to_ray_mats``: z along the ray (in world), x = the camera's
-y axis x z, y = z x x, origin at the camera centre.
+y axis x z, y = z x x, origin at the camera centre; so the optical-axis frame is the camera's
+(frames and angles match UCPE's code on golden data). UCPE itself unprojects a field-of-view
+(UCM) camera on the patch grid, with patch indices as coordinates and the principal point at
+``w / 2``; with general pinhole intrinsics the exact ray of a token is the one through its patch
+centre in pixels, which is what is used here.
 """
 
 from __future__ import annotations
@@ -14,24 +20,25 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from mvdepth.geometry.camera import camera_centers, invert_intrinsics
-
-PATCH = 14
+from mvdepth.geometry.camera import camera_centers, invert_intrinsics, pixel_grid
 
 
 def patch_directions(
-    intrinsics: Tensor, grid_size: tuple[int, int], num_special_tokens: int = 0
+    intrinsics: Tensor,
+    image_size: tuple[int, int],
+    grid_size: tuple[int, int],
+    num_special_tokens: int = 0,
 ) -> Tensor:
     """Unit camera-frame directions ``(..., T, 3)`` of every token of a frame.
 
     Args:
-        intrinsics: ``(..., 3, 3)`` pixels.
+        intrinsics: ``(..., 3, 3)`` pixels of an image of size ``image_size = (H, W)``.
         grid_size: patch grid ``(h, w)``; ``T = num_special_tokens + h * w``.
     """
-    h, w = grid_size
+    (height, width), (h, w) = image_size, grid_size
     dtype, device = intrinsics.dtype, intrinsics.device
-    rows = torch.arange(h, dtype=dtype, device=device) * PATCH + (PATCH - 1) / 2
-    cols = torch.arange(w, dtype=dtype, device=device) * PATCH + (PATCH - 1) / 2
+    rows = (torch.arange(h, dtype=dtype, device=device) + 0.5) * (height / h) - 0.5
+    cols = (torch.arange(w, dtype=dtype, device=device) + 0.5) * (width / w) - 0.5
     v, u = torch.meshgrid(rows, cols, indexing="ij")
     pixels = torch.stack([u, v, torch.ones_like(u)], dim=-1).reshape(h * w, 3)
     rays = pixels @ invert_intrinsics(intrinsics).transpose(-1, -2)  # (..., h * w, 3)
@@ -62,3 +69,34 @@ def ray_angles(directions: Tensor) -> Tensor:
     of camera-frame unit directions, as UCPE drives its RoPE."""
     x, y, z = directions.unbind(-1)
     return torch.stack([torch.atan2(x, z), -torch.asin(y.clamp(-1.0, 1.0))], dim=-1)
+
+
+def plucker_rays(
+    extrinsics: Tensor, intrinsics: Tensor, image_size: tuple[int, int], *, frame: str = "world"
+) -> Tensor:
+    """Per-pixel Plücker rays ``(..., 6, H, W)``: unit direction ``d`` then moment ``c x d``.
+
+    Args:
+        extrinsics: ``(..., 4, 4)`` world-to-camera, OpenCV axes.
+        intrinsics: ``(..., 3, 3)`` pixels of an image of size ``image_size = (H, W)``.
+        frame: ``world``: rays in the world frame of ``extrinsics`` (the camera centre ``c`` is
+            the origin of every ray); ``camera``: each camera at the origin (``d`` in its own
+            frame, ``c = 0`` so the moments are zero).
+
+    The moment ``m = p x d`` is the same for every point ``p`` on the ray; ``|m|`` is the ray's
+    distance to the world origin. Channels first, for a patch embedding.
+    """
+    if frame not in ("world", "camera"):
+        raise ValueError(f"frame must be 'world' or 'camera', got {frame!r}")
+    height, width = image_size
+    grid = pixel_grid(height, width, dtype=intrinsics.dtype, device=intrinsics.device)
+    to_world = invert_intrinsics(intrinsics)  # camera frame
+    if frame == "world":  # R^T K^-1: the pixel rays in the world frame
+        to_world = extrinsics[..., :3, :3].transpose(-1, -2) @ to_world
+    directions = F.normalize(grid @ to_world.transpose(-1, -2).unsqueeze(-3), dim=-1)
+    if frame == "world":
+        centers = camera_centers(extrinsics)[..., None, None, :].expand_as(directions)
+        moments = torch.cross(centers, directions, dim=-1)
+    else:
+        moments = torch.zeros_like(directions)
+    return torch.cat([directions, moments], dim=-1).movedim(-1, -3)

@@ -8,6 +8,10 @@ per token (tAdd is affine). Then, for each pair ``(i, j)``,
     s_ij = q~_i^T (Q_i^T J K_j) k~_j / sqrt(D),    out_i = sum_j softmax_j(s_ij) (O_i V_j) v~_j
 
 with ``x~ = [x; 1]``, ``J = diag(1, ..., 1, 0)`` and per-token operators ``Q, K, V, O``.
+
+Token rays (``cameras=ray``, ``rope_positions=angles``) are rebuilt here token by token: the
+patch-centre pixel is unprojected with ``inv(K)``, the ray frame is assembled as a
+ray-to-world matrix and inverted with ``torch.linalg.inv``.
 """
 
 from __future__ import annotations
@@ -46,6 +50,47 @@ def _camera_parts(viewmats: Tensor, kn: Tensor) -> dict[str, Tensor]:
     return {"K": k_mat, "t": t_mat, "R": r_mat, "I": eye}
 
 
+def _token_rays(
+    viewmats: Tensor,
+    intrinsics: Tensor,
+    image_size: tuple[int, int],
+    grid_size: tuple[int, int],
+    num_special_tokens: int,
+) -> tuple[Tensor, Tensor]:
+    """World-to-ray frames ``(B, S, T, 4, 4)`` and ``(elevation, azimuth)`` ``(B, S, T, 2)``."""
+    (height, width), (h, w) = image_size, grid_size
+    B, S = viewmats.shape[:2]
+    T = num_special_tokens + h * w
+    frames = torch.zeros(B, S, T, 4, 4, dtype=torch.float64)
+    angles = torch.zeros(B, S, T, 2, dtype=torch.float64)
+    for b in range(B):
+        for s in range(S):
+            k_inv = torch.linalg.inv(intrinsics[b, s])
+            to_world = torch.linalg.inv(viewmats[b, s])
+            for t in range(T):
+                if t < num_special_tokens:
+                    d = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+                else:
+                    r, c = divmod(t - num_special_tokens, w)
+                    u, v = (c + 0.5) * width / w - 0.5, (r + 0.5) * height / h - 0.5
+                    d = k_inv @ torch.tensor([u, v, 1.0], dtype=torch.float64)
+                    d = d / d.norm()
+                z = to_world[:3, :3] @ d
+                x = torch.linalg.cross(to_world[:3, 1], z)
+                x = x / x.norm()
+                ray_to_world = torch.eye(4, dtype=torch.float64)
+                ray_to_world[:3, 0], ray_to_world[:3, 1], ray_to_world[:3, 2] = (
+                    x,
+                    torch.linalg.cross(z, x),
+                    z,
+                )
+                ray_to_world[:3, 3] = to_world[:3, 3]
+                frames[b, s, t] = torch.linalg.inv(ray_to_world)
+                angles[b, s, t, 0] = -math.asin(float(d[1]))
+                angles[b, s, t, 1] = math.atan2(float(d[0]), float(d[2]))
+    return frames, angles
+
+
 def _compose(parts: str, factors: dict[str, Tensor]) -> Tensor:
     """``X = K^[K] @ T^[t] @ R^[R]`` (so ``Rt`` is the viewmat and ``KRt`` is ``P``)."""
     out = factors["I"]
@@ -70,9 +115,10 @@ def _rope_matrix(position: Tensor, dims: int) -> Tensor:
     return out
 
 
-def _positions(grid_size: tuple[int, int], num_special_tokens: int) -> list[tuple[int, int]]:
+def _positions(grid_size: tuple[int, int], num_special_tokens: int) -> Tensor:
     h, w = grid_size
-    return [(0, 0)] * num_special_tokens + [(r + 1, c + 1) for r in range(h) for c in range(w)]
+    grid = [(0, 0)] * num_special_tokens + [(r + 1, c + 1) for r in range(h) for c in range(w)]
+    return torch.tensor(grid, dtype=torch.float64)
 
 
 def _homogeneous(linear: Tensor, offset: Tensor) -> Tensor:
@@ -88,42 +134,42 @@ def _stream_operators(
     stream: StreamSpec,
     role: str,
     head_dim: int,
-    frame_cameras: dict[str, Tensor] | None,
-    positions: list[tuple[int, int]],
+    token_cameras: dict[str, Tensor] | None,
+    positions: Tensor,
 ) -> tuple[Tensor, Tensor]:
     """Per-token operators ``(first, second)``, each ``(B, S, T, D+1, D+1)``.
 
-    qk: ``(Q, K)``; vo: ``(V, O)``.
+    qk: ``(Q, K)``; vo: ``(V, O)``. ``token_cameras`` are ``(B, S, T, 4, 4)`` factors;
+    ``positions`` RoPE ``(y, x)`` per token, ``(B, S, T, 2)`` or ``(T, 2)``.
     """
     camera_dims, rope_dims = stream.layout(head_dim)
-    if frame_cameras is not None:
-        B, S = frame_cameras["I"].shape[:2]
-    else:
-        B, S = 1, 1
-    T = len(positions)
-    linear = torch.eye(head_dim, dtype=torch.float64).repeat(B, S, T, 1, 1)
-    offset = torch.zeros(B, S, T, head_dim, dtype=torch.float64)
+    if positions.ndim == 2:
+        positions = positions[None, None]
+    lead = token_cameras["I"].shape[:3] if token_cameras is not None else positions.shape[:3]
+    linear = torch.eye(head_dim, dtype=torch.float64).repeat(*lead, 1, 1)
+    offset = torch.zeros(*lead, head_dim, dtype=torch.float64)
     camera: CameraTerm | None = stream.camera
     if camera is not None:
         if camera.kind in ("matrix", "dual"):
-            x = _compose(camera.parts, frame_cameras)
+            x = _compose(camera.parts, token_cameras)
             m = x if camera.kind == "matrix" else torch.linalg.inv(x).transpose(-1, -2)
             block = torch.kron(torch.eye(camera_dims // 4, dtype=torch.float64), m)
-            linear[..., :camera_dims, :camera_dims] = block[:, :, None]
+            linear[..., :camera_dims, :camera_dims] = block
         else:
-            a = _compose(camera.parts, frame_cameras)[..., :3, :3]
-            trans = _compose(camera.translation, frame_cameras)
+            a = _compose(camera.parts, token_cameras)[..., :3, :3]
+            trans = _compose(camera.translation, token_cameras)
             # b = Kn t (Kt) or t (t): the translation column of K^[K] @ T(t).
             b = trans[..., :3, 3]
             for n in range(camera_dims // 6):
                 s = 6 * n
-                linear[..., s : s + 3, s : s + 3] = a[:, :, None]
-                offset[..., s + 3 : s + 6] = b[:, :, None]
+                linear[..., s : s + 3, s : s + 3] = a
+                offset[..., s + 3 : s + 6] = b
     if stream.rope:
-        for t, position in enumerate(positions):
-            rot = _rope_matrix(position, rope_dims).T  # E = R(theta)^T
-            rope = slice(camera_dims, camera_dims + rope_dims)
-            linear[:, :, t, rope, rope] = rot
+        rope = slice(camera_dims, camera_dims + rope_dims)
+        positions = positions.expand(*lead, 2)
+        for index in torch.cartesian_prod(*(torch.arange(n) for n in lead)).tolist():
+            rot = _rope_matrix(positions[tuple(index)], rope_dims).T  # E = R(theta)^T
+            linear[(*index, rope, rope)] = rot
     encoding = _homogeneous(linear, offset)  # E_t: x -> L x + c
     inverse = torch.linalg.inv(encoding)
     if role == "qk":
@@ -158,7 +204,23 @@ def naive_multiview_attention(
     cameras = None
     if spec.uses_cameras:
         viewmats = viewmats.double()
-        cameras = _camera_parts(viewmats, _normalized_k(intrinsics.double(), image_size))
+        if viewmats.ndim == 4:  # per frame -> per token
+            viewmats = viewmats[:, :, None].expand(-1, -1, T, -1, -1)
+        if intrinsics is None:
+            kn = torch.eye(3, dtype=torch.float64).expand(*viewmats.shape[:3], 3, 3)
+        else:
+            kn = _normalized_k(intrinsics.double(), image_size)
+            if kn.ndim == 4:
+                kn = kn[:, :, None].expand(-1, -1, T, -1, -1)
+        if spec.per_token:
+            frames, angles = _token_rays(
+                viewmats[:, :, 0], intrinsics.double(), image_size, grid_size, num_special_tokens
+            )
+            if spec.cameras == "ray":
+                viewmats, kn = frames, torch.eye(3, dtype=torch.float64).expand_as(kn)
+            if spec.rope_positions == "angles":
+                positions = angles * spec.angle_scale
+        cameras = _camera_parts(viewmats, kn)
     q_op, k_op = _stream_operators(spec.qk, "qk", D, cameras, positions)
     v_op, o_op = _stream_operators(spec.vo, "vo", D, cameras, positions)
 

@@ -35,10 +35,11 @@ def grid_positions(grid_size: tuple[int, int], num_special_tokens: int = 0, devi
 def rope_tables(
     positions: Tensor, dims: int, *, base: float = ROPE_BASE, dtype=torch.float32
 ) -> tuple[Tensor, Tensor]:
-    """``cos`` ``(T, dims)`` and ``sin`` ``(T, 2, dims/4)`` tables for :func:`apply_rope`.
+    """``cos`` ``(..., T, dims)`` and ``sin`` ``(..., T, 2, dims/4)`` tables for :func:`apply_rope`.
 
-    ``cos`` is laid out like the features (``[y, y, x, x]`` quarters); ``sin`` holds one copy per
-    axis (``[y, x]``). Angles are computed in float64, then cast to ``dtype``.
+    ``positions (..., T, 2)`` are ``(y, x)`` (integer grid indices, or any real values such as ray
+    angles). ``cos`` is laid out like the features (``[y, y, x, x]`` quarters); ``sin`` holds one
+    copy per axis (``[y, x]``). Angles are computed in float64, then cast to ``dtype``.
     """
     if dims % 4:
         raise ValueError(f"2D RoPE needs a multiple of 4 dims, got {dims}")
@@ -46,9 +47,9 @@ def rope_tables(
     inv_freq = base ** (
         -torch.arange(num_freqs, dtype=torch.float64, device=positions.device) / num_freqs
     )
-    angles = positions.to(torch.float64).unsqueeze(-1) * inv_freq  # (T, 2 axes, num_freqs)
-    cos = angles.cos().unsqueeze(-2).expand(-1, 2, 2, num_freqs).reshape(-1, dims)
-    return cos.to(dtype).contiguous(), angles.sin().to(dtype)
+    angles = positions.to(torch.float64).unsqueeze(-1) * inv_freq  # (..., T, 2 axes, num_freqs)
+    cos = angles.cos().unsqueeze(-2).expand(*angles.shape[:-1], 2, num_freqs)
+    return cos.reshape(*angles.shape[:-2], dims).to(dtype).contiguous(), angles.sin().to(dtype)
 
 
 def add_rotated_(out: Tensor, x: Tensor, sin: Tensor, *, inverse: bool = False) -> Tensor:

@@ -23,10 +23,28 @@ RoPE on the second half; a stream with only one of them puts it on all head dims
 
 The paper's ablations are spelled ``qk`` x ``vo`` in ``{none, 2D, P, P+2D}`` (Tables 1-2) and
 ``vo`` in ``{KRt, Rt, KR, Kt, K, R, t, none}`` each ``+2D`` with ``qk = P+2D`` (Table 3).
+
+Three options say where the streams' cameras and positions come from, and whether rays also enter
+the tokens (the ray-space encodings of the paper's extended comparison):
+
+``cameras``
+    ``frame`` (default): one world-to-camera matrix and one ``Kn`` per frame. ``ray``: UCPE's
+    relative ray encoding, one rigid world-to-ray frame per token (z along the ray through the
+    patch centre, no intrinsics, so camera terms may not name ``K``).
+``rope_positions``
+    ``grid`` (default): the patch row and column. ``angles``: the token ray's elevation and
+    azimuth in radians times ``angle_scale``, as UCPE's ``rope_precompute_coeffs`` (its released
+    Wan pipeline passes no such coefficients and so falls back to the patch grid: ``grid``).
+``ray_map``
+    ``none`` (default); ``plucker``: per-pixel Plücker rays ``(d, c x d)`` in the (normalised)
+    world frame, patchified and added to the patch tokens by a zero-initialised linear embedding
+    (the model owns it, see :mod:`mvdepth.model.ray_embedding`); ``camray``: the same with each
+    camera at the world origin (directions in the camera frame, zero moments; PRoPE's CamRay).
 """
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -36,6 +54,10 @@ CAMERA_PARTS = ("KRt", "Rt", "KR", "Kt", "K", "R", "t")
 _PART_ALIASES = {"P": "KRt"}
 
 CameraKind = Literal["matrix", "dual", "tadd"]
+CAMERA_SOURCES = ("frame", "ray")
+ROPE_POSITIONS = ("grid", "angles")
+RAY_MAPS = ("none", "plucker", "camray")
+ENCODING_OPTIONS = ("cameras", "rope_positions", "angle_scale", "ray_map")
 
 
 @dataclass(frozen=True)
@@ -114,31 +136,85 @@ class StreamSpec:
 
 @dataclass(frozen=True)
 class EncodingSpec:
-    """A positional encoding: independent query-key (``qk``) and value-output (``vo``) streams."""
+    """A positional encoding: independent query-key (``qk``) and value-output (``vo``) streams,
+    and where their cameras and positions come from (options in the module docstring)."""
 
     qk: StreamSpec
     vo: StreamSpec
     name: str = ""
+    cameras: str = "frame"
+    rope_positions: str = "grid"
+    angle_scale: float = 1.0
+    ray_map: str = "none"
+
+    def __post_init__(self) -> None:
+        for field, allowed in (
+            ("cameras", CAMERA_SOURCES),
+            ("rope_positions", ROPE_POSITIONS),
+            ("ray_map", RAY_MAPS),
+        ):
+            if getattr(self, field) not in allowed:
+                raise ValueError(
+                    f"encoding option {field}={getattr(self, field)!r}: expected one of "
+                    f"{', '.join(allowed)}"
+                )
+        if not (isinstance(self.angle_scale, int | float) and 0 < self.angle_scale < math.inf):
+            raise ValueError(f"angle_scale must be a positive number, got {self.angle_scale!r}")
+        streams = (self.qk, self.vo)
+        if self.cameras == "ray":
+            if not any(s.camera for s in streams):
+                raise ValueError("cameras=ray needs a camera term in the qk or vo stream")
+            for role, stream in zip(("qk", "vo"), streams, strict=True):
+                camera = stream.camera
+                if camera and "K" in camera.parts + camera.translation:
+                    raise ValueError(
+                        f"{role} stream '{stream}' names K, but ray frames (cameras=ray) have no "
+                        "intrinsics; use Rt, R or t (e.g. tadd(R,t))"
+                    )
+        if self.rope_positions == "angles" and not any(s.rope for s in streams):
+            raise ValueError("rope_positions=angles needs a 2D term in the qk or vo stream")
 
     def __str__(self) -> str:
-        return self.name or f"qk={self.qk};vo={self.vo}"
+        if self.name:
+            return self.name
+        options = [
+            f"{field}={getattr(self, field)}"
+            for field in ENCODING_OPTIONS
+            if getattr(self, field) != _DEFAULTS[field]
+        ]
+        return ";".join([f"qk={self.qk}", f"vo={self.vo}", *options])
 
     @property
     def uses_cameras(self) -> bool:
-        return self.qk.camera is not None or self.vo.camera is not None
+        """Whether the attention needs cameras (camera terms, or RoPE on ray angles)."""
+        return (
+            self.qk.camera is not None
+            or self.vo.camera is not None
+            or self.rope_positions == "angles"
+        )
+
+    @property
+    def per_token(self) -> bool:
+        """Whether cameras or RoPE positions differ between the tokens of one frame."""
+        return self.cameras == "ray" or self.rope_positions == "angles"
 
     @property
     def camera_cancels_within_frame(self) -> bool:
         """Whether the camera parts are the identity when all tokens share one camera.
 
-        True for every matrix/dual stream and for tAdd on values/outputs. tAdd on queries/keys
-        adds ``-b_j . k_j`` to the scores, which does not cancel.
+        True for every matrix/dual stream and for tAdd on values/outputs with per-frame cameras.
+        tAdd on queries/keys adds ``-b_j . k_j`` to the scores, which does not cancel; ray frames
+        differ token by token.
         """
-        return self.qk.camera is None or self.qk.camera.kind != "tadd"
+        tadd_qk = self.qk.camera is not None and self.qk.camera.kind == "tadd"
+        return not tadd_qk and self.cameras == "frame"
 
     def check_head_dim(self, head_dim: int) -> None:
         self.qk.check_head_dim(head_dim, "qk")
         self.vo.check_head_dim(head_dim, "vo")
+
+
+_DEFAULTS = {field: EncodingSpec.__dataclass_fields__[field].default for field in ENCODING_OPTIONS}
 
 
 _TERM_RE = re.compile(r"^(dual|tadd)\((.*)\)$")
@@ -194,31 +270,36 @@ def _parse_camera_term(term: str, text: str) -> CameraTerm:
     return CameraTerm("tadd", pieces[0], pieces[1])
 
 
-PRESETS: dict[str, tuple[str, str]] = {
-    "none": ("none", "none"),
-    "rope": ("2D", "none"),  # VGGT: RoPE on q and k over all head dims
-    "gta": ("Rt+2D", "Rt+2D"),
-    "prope": ("KRt+2D", "KRt+2D"),
-    "dppe_tadd": ("KRt+2D", "tadd(KR,Kt)+2D"),  # PRoPE on q/k, as the authors' code and paper
-    "dppe_dual": ("dual(KRt)+2D", "dual(KRt)+2D"),
+_UCPE = {"cameras": "ray", "rope_positions": "angles"}
+PRESETS: dict[str, dict[str, str]] = {
+    "none": {"qk": "none", "vo": "none"},
+    "rope": {"qk": "2D", "vo": "none"},  # VGGT: RoPE on q and k over all head dims
+    "plucker": {"qk": "2D", "vo": "none", "ray_map": "plucker"},  # rope + Plücker ray tokens
+    "gta": {"qk": "Rt+2D", "vo": "Rt+2D"},
+    "prope": {"qk": "KRt+2D", "vo": "KRt+2D"},
+    "dppe_tadd": {"qk": "KRt+2D", "vo": "tadd(KR,Kt)+2D"},  # PRoPE on q/k, as the authors' code
+    "dppe_dual": {"qk": "dual(KRt)+2D", "vo": "dual(KRt)+2D"},
+    # UCPE: PRoPE's streams on per-token ray frames; without intrinsics P is the frame itself.
+    "ucpe": {"qk": "Rt+2D", "vo": "Rt+2D", **_UCPE},
+    "ucpe_dual": {"qk": "dual(Rt)+2D", "vo": "dual(Rt)+2D", **_UCPE},
+    "ucpe_tadd": {"qk": "Rt+2D", "vo": "tadd(R,t)+2D", **_UCPE},
 }
-"""Named encodings: ``name -> (qk stream, vo stream)``."""
+"""Named encodings: ``name -> {"qk": stream, "vo": stream, options...}``."""
 
 ENCODINGS: tuple[str, ...] = tuple(PRESETS)
 
 
 def resolve_encoding(encoding: str | EncodingSpec | Mapping) -> EncodingSpec:
-    """Turn a preset name, a ``{"qk": ..., "vo": ...}`` mapping or a spec into an EncodingSpec.
+    """Turn a preset name, a mapping or a spec into an :class:`EncodingSpec`.
 
-    Mappings may also be ``{"name": <preset>}`` (as Hydra configs write them); a string
-    ``"qk=<stream>;vo=<stream>"`` is accepted too.
+    Mappings are ``{"qk": ..., "vo": ..., [name], [options]}`` (as Hydra configs write them) or
+    ``{"name": <preset>}``; a string ``"qk=<stream>;vo=<stream>[;<option>=<value>]"`` works too.
     """
     if isinstance(encoding, EncodingSpec):
         return encoding
     if isinstance(encoding, str):
         if encoding in PRESETS:
-            qk, vo = PRESETS[encoding]
-            return EncodingSpec(parse_stream(qk), parse_stream(vo), name=encoding)
+            return resolve_encoding({**PRESETS[encoding], "name": encoding})
         if "=" in encoding:
             fields = dict(item.split("=", 1) for item in encoding.split(";") if item)
             return resolve_encoding(fields)
@@ -230,15 +311,25 @@ def resolve_encoding(encoding: str | EncodingSpec | Mapping) -> EncodingSpec:
         keys = set(encoding) - {"name"}
         if not keys:
             return resolve_encoding(encoding["name"])
-        if keys != {"qk", "vo"}:
+        unknown = keys - {"qk", "vo", *ENCODING_OPTIONS}
+        if not {"qk", "vo"} <= keys or unknown:
             raise ValueError(
-                f"an encoding mapping needs exactly the keys qk and vo (and optionally name), "
-                f"got {sorted(encoding)}"
+                f"an encoding mapping needs the keys qk and vo (optionally name, "
+                f"{', '.join(ENCODING_OPTIONS)}), got {sorted(encoding)}"
             )
+        options = {field: encoding[field] for field in ENCODING_OPTIONS if field in encoding}
+        if "angle_scale" in options:
+            try:
+                options["angle_scale"] = float(options["angle_scale"])
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"angle_scale must be a number, got {options['angle_scale']!r}"
+                ) from None
         return EncodingSpec(
             parse_stream(str(encoding["qk"])),
             parse_stream(str(encoding["vo"])),
             name=str(encoding.get("name", "") or ""),
+            **{k: v if k == "angle_scale" else str(v) for k, v in options.items()},
         )
     raise ValueError(
         f"encoding must be a preset name, a mapping or an EncodingSpec, got {encoding!r}"
