@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import random_cameras
+from safetensors.torch import save_file
 
 from mvdepth.config import load_config
 from mvdepth.model import DinoBackbone, build_model
@@ -72,6 +74,21 @@ def test_converted_model_matches_vggt_outputs(case):
     for ours, theirs in ((out["depth"], expected_depth), (out["depth_conf"], expected_conf)):
         error = (ours - theirs).abs().max() / theirs.abs().max()
         assert error < 1e-4, float(error)
+
+
+def test_converted_plucker_model_starts_as_vggt():
+    """The ray embedding VGGT lacks is filled with zeros: the model predicts what VGGT does."""
+    model = quiet_build("tiny", "plucker")
+    mapped, report = convert_vggt_state_dict(dict(GOLDEN["state_dict"]), model)
+    assert report.added == {"ray_embedding": 2} and "added 2 zero tensors" in str(report)
+    model.load_state_dict(mapped, strict=True)
+    case = GOLDEN["cases"][0]
+    frames, size = case["images"].shape[1], case["images"].shape[-2:]
+    extrinsics, intrinsics = random_cameras(1, frames, tuple(size), dtype=torch.float32)
+    with torch.no_grad():
+        depth = model.eval()(case["images"], extrinsics, intrinsics)["depth"]
+    error = (depth - case["depth"].squeeze(-1)).abs().max() / case["depth"].abs().max()
+    assert error < 1e-4, float(error)
 
 
 def test_converted_model_matches_vggt_intermediates():
@@ -144,6 +161,16 @@ def test_convert_tool_round_trip(tmp_path):
     with torch.no_grad():
         depth = model.eval()(images)["depth"]
     torch.testing.assert_close(depth, GOLDEN["cases"][1]["depth"].squeeze(-1), rtol=1e-4, atol=1e-5)
+    # The same file initialises a plucker model (its ray embedding stays at zero)...
+    plucker = quiet_build("tiny", "plucker", f"model.weights={out}")
+    assert plucker.ray_embedding.proj.proj.weight.abs().max() == 0
+    # ...but a file that has a ray embedding must have all of it.
+    partial = tmp_path / "partial.safetensors"
+    state = plucker.state_dict()
+    del state["ray_embedding.proj.proj.bias"]
+    save_file(state, partial)
+    with pytest.raises(ValueError, match="1 missing keys"):
+        quiet_build("tiny", "plucker", f"model.weights={partial}")
 
 
 def test_count_params_tool_prints_vggt_1b_sizes():

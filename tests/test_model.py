@@ -36,7 +36,7 @@ def inputs(batch, frames, size, seed=0):
 
 @pytest.mark.parametrize("frames", [1, 2, 5])
 @pytest.mark.parametrize("size", [(28, 42), (42, 28)])
-@pytest.mark.parametrize("pe", ["rope", "prope"])
+@pytest.mark.parametrize("pe", ["rope", "prope", "ucpe_tadd"])
 def test_output_shapes(frames, size, pe):
     model = tiny(pe)
     images, extrinsics, intrinsics = inputs(2, frames, size)
@@ -93,14 +93,15 @@ def test_permuting_frames_after_the_first_permutes_outputs(pe):
     assert (swapped["depth"] - out["depth"][:, swap]).abs().max() > 1e-4
 
 
-@pytest.mark.parametrize("pe", ["gta", "prope", "dppe_dual", "dppe_tadd"])
+@pytest.mark.parametrize("pe", ["gta", "prope", "dppe_dual", "dppe_tadd", "ucpe", "ucpe_tadd"])
 def test_depth_is_invariant_to_a_global_rigid_change_of_world(pe):
     model = tiny(pe)
     images, extrinsics, intrinsics = inputs(1, 3, (28, 42))
     g = torch.Generator().manual_seed(3)
     rotation = random_rotations(1, g, dtype=torch.float32)[0]
     # tAdd's additive translation term is invariant to rotations only (see the PE notes).
-    translation = torch.zeros(3) if pe == "dppe_tadd" else torch.tensor([0.4, -1.0, 0.7])
+    tadd = pe.endswith("_tadd")
+    translation = torch.zeros(3) if tadd else torch.tensor([0.4, -1.0, 0.7])
     world = make_extrinsics(rotation, translation)
     with torch.no_grad():
         out = model(images, extrinsics, intrinsics)["depth"]
@@ -108,6 +109,36 @@ def test_depth_is_invariant_to_a_global_rigid_change_of_world(pe):
         other = model(images, extrinsics.flip(1), intrinsics)["depth"]
     torch.testing.assert_close(moved, out, rtol=1e-4, atol=1e-5)
     assert (other - out).abs().max() > 1e-4  # the cameras do matter
+
+
+def test_plucker_embedding_starts_at_zero_and_learns():
+    """A plucker model with rope's weights predicts what rope does; one step later the rays
+    (and so the cameras) matter."""
+    rope, plucker = tiny("rope"), tiny("plucker")
+    missing, unexpected = plucker.load_state_dict(rope.state_dict(), strict=False)
+    assert not unexpected and missing == [
+        "ray_embedding.proj.proj.weight",
+        "ray_embedding.proj.proj.bias",
+    ]
+    images, extrinsics, intrinsics = inputs(1, 3, (28, 42))
+    with torch.no_grad():
+        expected = rope(images, extrinsics, intrinsics)["depth"]
+        torch.testing.assert_close(plucker(images, extrinsics, intrinsics)["depth"], expected)
+    assert not plucker.encoding.uses_cameras and plucker.needs_cameras and not rope.needs_cameras
+    with pytest.raises(ValueError, match="embeds rays: pass the cameras"):
+        plucker(images)
+    weight = plucker.ray_embedding.proj.proj.weight
+    assert weight.requires_grad and any(p is weight for p in plucker.trainable_parameters())
+    optimizer = torch.optim.SGD(plucker.trainable_parameters(), lr=1e-2)
+    plucker.train()
+    plucker(images, extrinsics, intrinsics)["depth"].mean().backward()
+    assert weight.grad.abs().max() > 0
+    optimizer.step()
+    plucker.eval()
+    with torch.no_grad():
+        out = plucker(images, extrinsics, intrinsics)["depth"]
+        other = plucker(images, extrinsics.flip(1), intrinsics.flip(1))["depth"]
+    assert (other - out).abs().max() > 1e-6
 
 
 def test_bf16_autocast_forward():

@@ -12,6 +12,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from mvdepth.config import CONFIG_DIR
+from mvdepth.pe import ENCODINGS
 from mvdepth.train import DepthLoss, gradient_loss, lr_multiplier, multi_scale_gradient_loss
 from mvdepth.train.checkpoint import list_checkpoints, resolve_resume, save_checkpoint
 from mvdepth.train.trainer import NonFiniteError, Trainer, resolve_precision
@@ -320,7 +321,7 @@ def test_two_cpu_processes_end_with_identical_weights(tmp_path):
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-@pytest.mark.parametrize("pe", ["rope", "prope", "dppe_tadd", "dppe_dual", "gta"])
+@pytest.mark.parametrize("pe", ENCODINGS)
 def test_paper_config_is_the_paper_recipe_with_only_the_pe_switched(tmp_path, pe):
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("train", overrides=["experiment=paper_depth", f"pe={pe}", "seed=2"])

@@ -5,7 +5,8 @@
 Keeps the aggregator (DINOv2 included) and the depth head, drops the camera/point/track heads,
 prints what it mapped and dropped, and writes atomically (a crash never leaves a partial file).
 Load the result with ``model.weights=<OUT>`` in the model config; it is also the natural
-initialisation for fine-tuning with a camera-aware PE (the PE adds no parameters).
+initialisation for fine-tuning with a camera-aware PE (the attention PEs add no parameters; the
+``plucker`` ray embedding, absent from the file, starts at zero).
 """
 
 from __future__ import annotations

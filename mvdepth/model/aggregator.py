@@ -105,13 +105,21 @@ class Aggregator(nn.Module):
         others = special[:, 1:].expand(batch, frames - 1, -1, -1)
         return torch.cat([first, others], dim=1).flatten(0, 1)
 
-    def forward(self, images: Tensor, pe: PEContext, plain: PEContext) -> dict[int, Tensor]:
+    def forward(
+        self,
+        images: Tensor,
+        pe: PEContext,
+        plain: PEContext,
+        patch_offsets: Tensor | None = None,
+    ) -> dict[int, Tensor]:
         """Run the blocks.
 
         Args:
             images: ``(B, S, 3, H, W)`` in ``[0, 1]``, H and W multiples of 14.
             pe: context of the configured encoding (used by the kinds in ``pe_blocks``).
             plain: context without positional encoding (used by the other kinds).
+            patch_offsets: ``(B * S, h * w, C)`` added to the backbone's patch tokens (a ray
+                embedding), or ``None``.
 
         Returns:
             ``{layer: (B, S, T, 2C)}`` for ``output_layers``: the frame block's and the global
@@ -119,6 +127,8 @@ class Aggregator(nn.Module):
         """
         B, S, _, H, W = images.shape
         patches = self.patch_embed(images.flatten(0, 1))  # (B * S, h * w, C)
+        if patch_offsets is not None:
+            patches = patches + patch_offsets.to(patches.dtype)
         tokens = torch.cat([self.special_tokens(B, S).to(patches.dtype), patches], dim=1)
         T, C = tokens.shape[1:]
         contexts = {kind: pe if kind in self.pe_blocks else plain for kind in ATTENTION_KINDS}

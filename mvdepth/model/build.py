@@ -57,9 +57,16 @@ def build_model(cfg: Mapping) -> MVDepthModel:
 
 
 def load_model_weights(model: MVDepthModel, path: str | Path) -> None:
-    """Load a full mvdepth state dict strictly (clear error on any missing/unexpected key)."""
+    """Load a full mvdepth state dict strictly (clear error on any missing/unexpected key).
+
+    One exception: a file with none of the modules VGGT lacks (:attr:`MVDepthModel.ADDED_PREFIXES`,
+    e.g. a converted VGGT checkpoint loaded into a ``plucker`` model) leaves them at their zero
+    initialisation.
+    """
     state = load_state_dict_file(path)
     missing, unexpected = model.load_state_dict(state, strict=False)
+    if not any(key.startswith(model.ADDED_PREFIXES) for key in state):
+        missing = [key for key in missing if not key.startswith(model.ADDED_PREFIXES)]
     if missing or unexpected:
         raise ValueError(
             f"{path}: does not match the model: {len(missing)} missing keys "

@@ -3,7 +3,9 @@
 Kept: the aggregator (its DINOv2 ``patch_embed`` goes through timm's DINOv2 filter, which moves
 the register tokens and splits the class position embedding) and the depth head; module names
 are otherwise VGGT's. Dropped: the camera, point and track heads. Strict on what is kept: every
-model key must be filled with a tensor of the right shape and every kept key must land.
+model key must be filled with a tensor of the right shape and every kept key must land; the
+modules VGGT lacks (:attr:`MVDepthModel.ADDED_PREFIXES`, e.g. a Plücker ray embedding) are filled
+with zeros, their initialisation, so the converted model computes what VGGT does.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
+import torch
 from timm.models.vision_transformer import checkpoint_filter_fn
 from torch import Tensor
 
@@ -28,12 +31,16 @@ class ConversionReport:
 
     mapped: Counter = field(default_factory=Counter)
     dropped: Counter = field(default_factory=Counter)
+    added: Counter = field(default_factory=Counter)
 
     def __str__(self) -> str:
         lines = [f"mapped {sum(self.mapped.values())} tensors:"]
         lines += [f"  {name}: {count}" for name, count in sorted(self.mapped.items())]
         lines.append(f"dropped {sum(self.dropped.values())} tensors:")
         lines += [f"  {name}: {count}" for name, count in sorted(self.dropped.items())]
+        if self.added:
+            lines.append(f"added {sum(self.added.values())} zero tensors (not in VGGT):")
+            lines += [f"  {name}: {count}" for name, count in sorted(self.added.items())]
         return "\n".join(lines)
 
 
@@ -77,6 +84,10 @@ def convert_vggt_state_dict(
     report.mapped["aggregator.patch_embed"] = len(backbone)
 
     expected = {k: v.shape for k, v in model.state_dict().items()}
+    for key in expected:
+        if key.startswith(model.ADDED_PREFIXES) and key not in mapped:
+            mapped[key] = torch.zeros(expected[key])
+            report.added[_group(key)] += 1
     missing = sorted(set(expected) - set(mapped))
     extra = sorted(set(mapped) - set(expected))
     wrong = [k for k in set(expected) & set(mapped) if tuple(mapped[k].shape) != tuple(expected[k])]

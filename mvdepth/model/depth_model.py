@@ -10,6 +10,7 @@ from torch import Tensor, nn
 from mvdepth.geometry import validate_cameras
 from mvdepth.model.aggregator import Aggregator, grid_size
 from mvdepth.model.dpt_head import DPTHead
+from mvdepth.model.ray_embedding import RayEmbedding
 from mvdepth.pe import EncodingSpec, PEContext, resolve_encoding
 
 
@@ -20,12 +21,17 @@ class MVDepthModel(nn.Module):
         aggregator: the trunk (holds the frozen backbone as ``aggregator.patch_embed``).
         depth_head: DPT head over ``2 * embed_dim`` channels.
         encoding: PE preset name, ``{"qk", "vo"}`` mapping or spec (see :mod:`mvdepth.pe`).
+            An encoding with a ``ray_map`` (``plucker``) also gets ``ray_embedding``
+            (:class:`~mvdepth.model.ray_embedding.RayEmbedding`), added to the patch tokens.
 
     ``check_cameras`` (default on): validate the cameras in every forward. The trainer turns it
     off and checks each batch on the CPU instead, so a training forward never waits for the GPU.
     """
 
     check_cameras: bool = True
+    ADDED_PREFIXES = ("ray_embedding.",)
+    """Modules VGGT does not have; they start at zero, so weights without them (a converted VGGT
+    checkpoint, a model trained with another PE) load and leave them at zero."""
 
     def __init__(
         self,
@@ -38,6 +44,11 @@ class MVDepthModel(nn.Module):
         self.depth_head = depth_head
         self.encoding = resolve_encoding(encoding)
         self.encoding.check_head_dim(aggregator.head_dim)
+        self.ray_embedding = None
+        if self.encoding.ray_map != "none":
+            self.ray_embedding = RayEmbedding(
+                aggregator.camera_token.shape[-1], self.encoding.ray_map
+            )
         missing = set(depth_head.intermediate_layer_idx) - set(aggregator.output_layers)
         if missing:
             raise ValueError(
@@ -89,6 +100,11 @@ class MVDepthModel(nn.Module):
             raise ValueError(f"extrinsics must be ({B}, {S}, 4, 4) to match images, got {shape}")
         if extrinsics is not None and self.check_cameras:
             validate_cameras(extrinsics, intrinsics)
+        patch_offsets = None
+        if self.ray_embedding is not None:
+            if extrinsics is None or intrinsics is None:
+                raise ValueError(f"encoding '{self.encoding}' embeds rays: pass the cameras")
+            patch_offsets = self.ray_embedding(extrinsics, intrinsics, (H, W))
         head_dim = self.aggregator.head_dim
         specials = self.aggregator.patch_start_idx
         pe = PEContext(
@@ -103,7 +119,13 @@ class MVDepthModel(nn.Module):
             validate=False,  # checked above, or trusted
         )
         plain = PEContext("none", head_dim=head_dim, grid_size=grid, num_special_tokens=specials)
-        return self.aggregator(images, pe, plain)
+        return self.aggregator(images, pe, plain, patch_offsets)
+
+    @property
+    def needs_cameras(self) -> bool:
+        """Whether :meth:`forward` needs extrinsics and intrinsics (a camera-aware PE in the
+        attention, or a ray embedding)."""
+        return self.encoding.uses_cameras or self.ray_embedding is not None
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         """Everything but the frozen backbone."""

@@ -232,7 +232,7 @@ class Trainer:
     def check_first_batch(self, batch: dict) -> None:
         """Fail at the start, not at step 10,000, when data and model do not fit together."""
         encoding = self.unwrapped.encoding
-        if encoding.uses_cameras and (
+        if self.unwrapped.needs_cameras and (
             batch.get("extrinsics") is None or batch.get("intrinsics") is None
         ):
             raise ValueError(
