@@ -25,6 +25,18 @@ def test_presets_expand_to_their_grids(tmp_path):
     assert "pe.qk=P+2D" in qk_vo[-1].overrides and "pe.vo=P+2D" in qk_vo[-1].overrides
     assert len(Study.load("ablation_vo_camera").runs(tmp_path)) == 7 * 3
     assert Study.load("paper_depth").launch[:2] == ["accelerate", "launch"]
+    ray_space = Study.load("ray_space").runs(tmp_path)
+    assert len(ray_space) == 8 * 3 and "pe=ucpe_tadd" in ray_space[-1].overrides
+    assert {r.pe for r in Study.load("ray_space_gpu").runs(tmp_path)} >= {"plucker", "ucpe"}
+    # An ablation point may carry the ray options; a bad one fails before any run starts.
+    point = {"name": "ucpe_grid", "qk": "Rt+2D", "vo": "Rt+2D", "cameras": "ray"}
+    (run,) = Study.load("ablation_vo_camera", ["seeds=[0]", f"pes=[{point}]"]).runs(tmp_path)
+    assert run.overrides[1:6] == [
+        "pe=ablation", "pe.name=ucpe_grid", "pe.qk=Rt+2D", "pe.vo=Rt+2D", "pe.cameras=ray"
+    ]  # fmt: skip
+    for bad, message in (({"camera": "ray"}, "unknown keys"), ({"cameras": "rays"}, "cameras=")):
+        with pytest.raises(ValueError, match=message):
+            Study.load("ablation_vo_camera", [f"pes=[{dict(point, **bad)}]"]).runs(tmp_path)
     assert Study.load("small_cpu", ["seeds=[4]"]).seeds == [4]
     with pytest.raises(FileNotFoundError, match="small_cpu"):
         Study.load("nope")

@@ -32,7 +32,8 @@ def test_benchmark_suite_writes_json_and_tables(tmp_path):
         assert row["inference_s"] > 0 and row["train_peak_mib"] > row["inference_peak_mib"] > 0
     attention = json.loads((tmp_path / "attention.json").read_text())
     assert {r["method"] for r in attention["rows"]} == {
-        "sdpa", "none", "rope", "gta", "prope", "dppe_tadd", "dppe_dual",
+        "sdpa", "none", "rope", "gta", "prope", "dppe_tadd", "dppe_dual", "ucpe", "ucpe_dual",
+        "ucpe_tadd",
     }  # fmt: skip
     data = json.loads((tmp_path / "data.json").read_text())
     assert [r["dataset"] for r in data["rows"]] == ["synthetic", "megasynth"]

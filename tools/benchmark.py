@@ -27,7 +27,7 @@ from pathlib import Path
 
 import torch
 
-from mvdepth.bench.attention import attention_table, bench_attention
+from mvdepth.bench.attention import ATTENTION_PRESETS, attention_table, bench_attention
 from mvdepth.bench.data import SOURCES, bench_data, data_table
 from mvdepth.bench.measure import machine_info
 from mvdepth.bench.model import bench_model, model_table
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
         elif suite == "attention":
             settings = {"heads": args.heads, "head_dim": args.head_dim, "grid": args.grid}
             rows = bench_attention(
-                args.attention_frames, ["sdpa", *ENCODINGS], heads=args.heads,
+                args.attention_frames, ["sdpa", *ATTENTION_PRESETS], heads=args.heads,
                 head_dim=args.head_dim, grid=tuple(args.grid), device=device,
                 dtype=args.dtype or ("bfloat16" if cuda else "float32"), repeats=args.repeats,
             )  # fmt: skip

@@ -13,12 +13,15 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from mvdepth.bench.measure import PeakMemory, random_cameras, time_call
-from mvdepth.pe import ENCODINGS, PEContext
+from mvdepth.pe import ENCODINGS, PEContext, resolve_encoding
+
+# Presets with their own attention (plucker's is rope's: its rays enter the tokens instead).
+ATTENTION_PRESETS = tuple(p for p in ENCODINGS if resolve_encoding(p).ray_map == "none")
 
 
 def bench_attention(
     frames: Sequence[int] = (2, 8, 24),
-    methods: Sequence[str] = ("sdpa", *ENCODINGS),
+    methods: Sequence[str] = ("sdpa", *ATTENTION_PRESETS),
     *,
     heads: int = 16,
     head_dim: int = 64,

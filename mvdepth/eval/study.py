@@ -26,6 +26,7 @@ from omegaconf import OmegaConf
 
 from mvdepth.config import CONFIG_DIR, apply_overrides
 from mvdepth.eval.evaluate import evaluate_checkpoints
+from mvdepth.pe import ENCODING_OPTIONS, resolve_encoding
 from mvdepth.train.checkpoint import list_checkpoints
 from mvdepth.utils.markdown import markdown_table
 
@@ -103,13 +104,19 @@ class Study:
 
 
 def _pe_overrides(pe) -> tuple[str, list[str]]:
-    """``(label, overrides)`` of a preset name or an ``{name, qk, vo}`` ablation point."""
+    """``(label, overrides)`` of a preset name or an ``{name, qk, vo, [options]}`` point of the
+    ablation grid (options as in :mod:`mvdepth.pe.spec`, e.g. ``cameras: ray``)."""
     if isinstance(pe, str):
         return pe, [f"pe={pe}"]
     if not isinstance(pe, dict) or not {"name", "qk", "vo"} <= set(pe):
         raise ValueError(f"a study PE is a preset name or {{name, qk, vo}}, got {pe!r}")
+    unknown = set(pe) - {"name", "qk", "vo", *ENCODING_OPTIONS}
+    if unknown:
+        raise ValueError(f"study PE {pe['name']!r}: unknown keys {sorted(unknown)}")
+    resolve_encoding(pe)  # a bad stream or option fails here, before any run starts
     name = str(pe["name"])
-    return name, ["pe=ablation", f"pe.name={name}", f"pe.qk={pe['qk']}", f"pe.vo={pe['vo']}"]
+    fields = ["qk", "vo", *(key for key in ENCODING_OPTIONS if key in pe)]
+    return name, ["pe=ablation", f"pe.name={name}", *(f"pe.{key}={pe[key]}" for key in fields)]
 
 
 def is_complete(run: RunSpec) -> bool:
