@@ -1,7 +1,7 @@
 # The paper's extended comparison (appendix, "Comparison of camera-based positional encodings
 # across datasets") on the small CPU setting with orbit trajectories: the Plücker ray-map
 # baseline, the image-level encodings and UCPE's token-level ray frames with DPPE's decoupling
-# (8 encodings x 3 seeds, ~45 s per run on 2 cores):
+# (8 encodings x 3 seeds, 12.5 minutes with --jobs 2 on 2 cores):
 #   python tools/study.py ray_space --jobs 2 threads_per_run=1
 experiment: study_small
 pes: [rope, plucker, prope, dppe_tadd, dppe_dual, ucpe, ucpe_dual, ucpe_tadd]

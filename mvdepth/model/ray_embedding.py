@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import torch
 from timm.layers import PatchEmbed
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from mvdepth.pe.rays import plucker_rays
 
@@ -46,5 +48,12 @@ class RayEmbedding(nn.Module):
             extrinsics: ``(B, S, 4, 4)`` world-to-camera, OpenCV axes.
             intrinsics: ``(B, S, 3, 3)`` pixels of the ``image_size = (H, W)`` input images.
         """
+        if torch.is_grad_enabled() and self.proj.proj.weight.requires_grad:
+            # The weight gradient needs the whole ray map (6 floats per pixel); recomputing it in
+            # the backward pass is cheap and keeps it out of the saved activations.
+            return checkpoint(self._embed, extrinsics, intrinsics, image_size, use_reentrant=False)
+        return self._embed(extrinsics, intrinsics, image_size)
+
+    def _embed(self, extrinsics: Tensor, intrinsics: Tensor, image_size: tuple[int, int]):
         rays = plucker_rays(extrinsics, intrinsics, image_size, frame=self.frame)
         return self.proj(rays.flatten(0, 1).to(self.proj.proj.weight.dtype))

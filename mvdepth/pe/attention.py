@@ -258,7 +258,7 @@ class PEContext:
         self.num_frames: int | None = None
         self.batch_size: int | None = None
         self.per_token_cameras = False
-        positions: Tensor = grid_positions(self.grid_size, num_special_tokens)  # (T, 2)
+        positions: Tensor | None = None  # RoPE (y, x) per token (B, S, T, 2), else the grid
 
         dtype = dtype or _promote(None if viewmats is None else viewmats.dtype)
         cameras = None
@@ -311,9 +311,9 @@ class PEContext:
         self.device = torch.device(device or "cpu")
         # Whether tokens of one frame differ in camera or RoPE position (frame attention then
         # needs the frames' cameras).
-        self.per_token = self.per_token_cameras or positions.ndim == 4
-
-        positions = positions.to(self.device)
+        self.per_token = self.per_token_cameras or positions is not None
+        if positions is None:  # (T, 2), made on the device (no host-device copy per forward)
+            positions = grid_positions(self.grid_size, num_special_tokens, device=self.device)
         tables: dict[int, tuple[Tensor, Tensor]] = {}
         for stream in (self.spec.qk, self.spec.vo):
             dims = stream.layout(head_dim)[1]

@@ -90,13 +90,23 @@ def plucker_rays(
         raise ValueError(f"frame must be 'world' or 'camera', got {frame!r}")
     height, width = image_size
     grid = pixel_grid(height, width, dtype=intrinsics.dtype, device=intrinsics.device)
-    to_world = invert_intrinsics(intrinsics)  # camera frame
+    to_ray = invert_intrinsics(intrinsics)  # pixel -> unnormalised direction (camera frame)
     if frame == "world":  # R^T K^-1: the pixel rays in the world frame
-        to_world = extrinsics[..., :3, :3].transpose(-1, -2) @ to_world
-    directions = F.normalize(grid @ to_world.transpose(-1, -2).unsqueeze(-3), dim=-1)
-    if frame == "world":
-        centers = camera_centers(extrinsics)[..., None, None, :].expand_as(directions)
-        moments = torch.cross(centers, directions, dim=-1)
+        to_ray = extrinsics[..., :3, :3].transpose(-1, -2) @ to_ray
+        moment = _cross_matrix(camera_centers(extrinsics)) @ to_ray  # c x (R^T K^-1 p)
     else:
-        moments = torch.zeros_like(directions)
-    return torch.cat([directions, moments], dim=-1).movedim(-1, -3)
+        moment = torch.zeros_like(to_ray)
+    # Direction and moment are linear in the pixel: one (H W, 3) @ (3, 6) product per view,
+    # then both divided by the direction's norm.
+    rays = grid.view(-1, 3) @ torch.cat([to_ray, moment], dim=-2).transpose(-1, -2)
+    rays = rays / rays[..., :3].norm(dim=-1, keepdim=True)
+    # (..., 6, H, W) as a channels-last view, which the patch convolution takes as it is.
+    return rays.unflatten(-2, (height, width)).movedim(-1, -3)
+
+
+def _cross_matrix(vectors: Tensor) -> Tensor:
+    """``[v]_x (..., 3, 3)`` with ``[v]_x @ u = v x u``."""
+    x, y, z = vectors.unbind(-1)
+    zero = torch.zeros_like(x)
+    rows = [torch.stack(r, -1) for r in ((zero, -z, y), (z, zero, -x), (-y, x, zero))]
+    return torch.stack(rows, -2)
