@@ -67,7 +67,8 @@ class MVDepthModel(nn.Module):
             images: ``(B, S, 3, H, W)`` RGB in ``[0, 1]``; H, W multiples of 14.
             extrinsics: ``(B, S, 4, 4)`` world-to-camera, OpenCV axes. Depth comes out in the
                 units of these cameras (normalise the scene first, see
-                :func:`mvdepth.geometry.normalize_scene`). May be omitted for ``rope``/``none``.
+                :func:`mvdepth.geometry.normalize_scene`). May be omitted when
+                :attr:`needs_cameras` is false (``rope``, ``none``).
             intrinsics: ``(B, S, 3, 3)`` in pixels of these ``H x W`` images.
 
         Returns:

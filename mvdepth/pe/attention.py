@@ -349,8 +349,9 @@ class PEContext:
             q, k, v: ``(B * S, heads, T, D)``, one frame per row, frames of a batch element
                 consecutive.
 
-        All tokens of a row share one camera, so camera parts that cancel exactly
-        (:attr:`EncodingSpec.camera_cancels_within_frame`) are skipped; RoPE remains.
+        With per-frame cameras all tokens of a row share one camera, so camera parts that
+        cancel exactly (:attr:`EncodingSpec.camera_cancels_within_frame`) are skipped and RoPE
+        remains; per-token cameras (ray frames) and ray-angle RoPE are applied in full.
         """
         encoded = self.encode(q, k, v, frame=True)
         return self.decode(F.scaled_dot_product_attention(*encoded), frame=True)
