@@ -158,3 +158,32 @@ def test_validation_samples_do_not_depend_on_the_run_seed():
     first, second = (build_val_sets(cfg)["synthetic"][0][0] for cfg in runs)
     assert first["scene"] == second["scene"]
     assert torch.equal(first["images"], second["images"])
+
+
+@pytest.mark.parametrize("pe", ["plucker", "ucpe_tadd"])
+def test_ray_space_runs_evaluate_as_they_validated(tmp_path, pe):
+    """The PE options (ray frames, angle RoPE, the Plücker embedding's weights) survive the run
+    directory: evaluating it rebuilds the same model and reproduces the trainer's validation."""
+    run_dir = tmp_path / "run"
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=[
+            "experiment=demo", f"pe={pe}", f"run_dir={run_dir}", "train.steps=2",
+            "train.val_every=2", "train.tensorboard=false", "data.image_width=56",
+            "data.max_images=4", "data.views=[2,2]", "data.val.0.items=2",
+            "data.val.0.image_size=[28,56]", "resume=null",  # width 64: tAdd needs head dim 16
+        ])  # fmt: skip
+    summary = Trainer(cfg).run()
+    eval_cli.main([str(run_dir / "model.safetensors"), "--out", str(tmp_path / "eval")])
+    (row,) = (
+        r for r in read_jsonl(tmp_path / "eval" / "results.jsonl") if r.get("units") == "normalised"
+    )
+    assert row["pe"] == pe
+    assert row["l1"] == pytest.approx(summary["final"]["val/synthetic/l1"], rel=1e-10)
+    # Guard: the options matter (another ray map / RoPE positions change the numbers; little,
+    # as two steps from the small layer-scale init the blocks add little to the tokens).
+    other = "pe.ray_map=camray" if pe == "plucker" else "pe.rope_positions=grid"
+    eval_cli.main([str(run_dir / "model.safetensors"), "--out", str(tmp_path / "e2"), other])
+    (changed,) = (
+        r for r in read_jsonl(tmp_path / "e2" / "results.jsonl") if r.get("units") == "normalised"
+    )
+    assert abs(changed["l1"] - row["l1"]) > 1e-8 * row["l1"]
