@@ -104,30 +104,27 @@ def _apply_affine(x: Tensor, affine: _Affine, camera: CameraTerm) -> Tensor:
     """Apply a per-frame or per-token camera part to ``x (B, h, S, T, c)``; returns a new
     tensor."""
     B, h, S, T, c = x.shape
-    per_token = affine.right.shape[3] != 1
     if camera.kind != "tadd":
-        if not per_token:
+        if affine.right.shape[3] == 1:
             # Per frame: one (T * c/4, 4) @ (4, 4) product per (batch, head, frame).
             blocks = x.reshape(B, h, S, T * (c // 4), 4)
             return (blocks @ affine.right[:, :, :, 0]).view(B, h, S, T, c)
-        return _per_token_product(x.reshape(B, h, S, T, c // 4, 4), affine.right).view_as(x)
+        return _blockwise_product(x.reshape(B, h, S, T, c // 4, 4), affine.right).view_as(x)
     out = x.clone()  # the trailing (c mod 6) dims pass through, as in the authors' code
     usable = c - c % 6
     blocks = x[..., :usable].unflatten(-1, (usable // 6, 6))
     out_blocks = out[..., :usable].unflatten(-1, (usable // 6, 6))
-    if per_token:
-        out_blocks[..., :3] = _per_token_product(blocks[..., :3], affine.right)
-    else:
-        out_blocks[..., :3] = blocks[..., :3] @ affine.right
+    out_blocks[..., :3] = _blockwise_product(blocks[..., :3], affine.right)
     out_blocks[..., 3:] += affine.offset
     return out
 
 
-def _per_token_product(blocks: Tensor, right: Tensor) -> Tensor:
-    """``blocks (B, h, S, T, n, k) @ right (B, 1, S, T, k, k)`` per token.
+def _blockwise_product(blocks: Tensor, right: Tensor) -> Tensor:
+    """``blocks (B, h, S, T, n, k) @ right (B, 1, S, T|1, k, k)``, per token or per frame.
 
-    As one batched product per token over all heads and blocks (``(h n, k) @ (k, k)``), which is
-    several times faster than broadcasting the ``(k, k)`` matrices over the heads.
+    As one batched product per token (or frame) over all heads and blocks
+    (``(h n, k) @ (k, k)``), which is several times faster than broadcasting the ``(k, k)``
+    matrices over the heads.
     """
     return torch.einsum("bhstnj,bstji->bhstni", blocks, right[:, 0])
 
