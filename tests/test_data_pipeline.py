@@ -9,7 +9,14 @@ from conftest import reprojection
 
 from mvdepth.data import build_dataset
 from mvdepth.data.sampling import sample_overlap, sample_random, sample_window
-from mvdepth.data.synthetic import TRAJECTORIES, SyntheticDataset, SyntheticScene
+from mvdepth.data.statistics import depth_scale_statistics
+from mvdepth.data.synthetic import (
+    TRAJECTORIES,
+    SyntheticDataset,
+    SyntheticScene,
+    draw_baseline,
+    trajectory_cameras,
+)
 from mvdepth.data.transforms import ColorJitter, View, crop_and_resize, target_shape
 from mvdepth.geometry import camera_centers, depth_to_world_points, project
 from mvdepth.geometry.conventions import look_at
@@ -65,18 +72,73 @@ def test_synthetic_is_deterministic_and_seeded():
 
 
 def test_synthetic_trajectory_options():
-    """A list of modes mixes just those; a fixed orbit step fixes the view spacing."""
+    """A list of modes mixes just those; a fixed baseline fixes the orbit's view spacing."""
     mixed = SyntheticDataset(2, (28, 42), trajectory=["pan", "dolly"], length=12)
     assert {mixed[i]["scene"].rsplit("-", 1)[1] for i in range(12)} == {"pan", "dolly"}
-    item = SyntheticDataset(3, (28, 42), trajectory="orbit", orbit_step=(0.3, 0.3))[0]
-    centres = -torch.einsum(
-        "sji,sj->si", item["extrinsics"][:, :3, :3], item["extrinsics"][:, :3, 3]
-    )
-    # Chords of one circle, 1 and 2 steps apart (similarity-invariant ratio).
-    ratio = (centres[1] - centres[0]).norm() / (centres[2] - centres[0]).norm()
-    assert ratio.item() == pytest.approx(math.sin(0.15) / math.sin(0.3), rel=1e-4)
+    item = SyntheticDataset(3, (28, 42), trajectory="orbit", baseline=(0.3, 0.3))[0]
+    centres = camera_centers(item["extrinsics"].double())
+    # Chords of one circle, 1 and 2 steps apart (similarity-invariant ratio): cos(theta / 2).
+    ratio = (centres[2] - centres[0]).norm() / (centres[1] - centres[0]).norm()
+    theta = 2 * math.acos(ratio.item() / 2)
+    # chord = 0.3 x the distance to the target, which is 0.85-1.25 x the orbit radius here.
+    assert 2 * math.asin(0.15 * 0.85) < theta < 2 * math.asin(0.15 * 1.25), theta
     with pytest.raises(ValueError, match="trajectory"):
         SyntheticDataset(2, (28, 42), trajectory=["orbit", "zoom"])
+    for bad in [(0.0, 0.5), (0.5, 0.1), (-1, 1)]:
+        with pytest.raises(ValueError, match="baseline"):
+            SyntheticDataset(2, (28, 42), baseline=bad)
+
+
+def test_baseline_draws_are_log_uniform_in_range():
+    rng = np.random.default_rng(0)
+    draws = np.array([draw_baseline(rng, (0.06, 0.6)) for _ in range(4000)])
+    assert draws.min() >= 0.06 and draws.max() <= 0.6
+    logs = np.log(draws)
+    assert logs.mean() == pytest.approx(np.log(0.06 * 0.6) / 2, abs=0.03)  # log-midpoint
+    assert logs.std() == pytest.approx(np.log(10) / math.sqrt(12), rel=0.05)  # log-uniform
+    assert draw_baseline(rng, (0.3, 0.3)) == 0.3
+
+
+@pytest.mark.parametrize("trajectory", ["orbit", "dolly", "truck", "random"])
+def test_normalised_depth_scales_inversely_with_the_baseline(trajectory):
+    """The same scene and first camera with twice the baseline: half the normalised depth of
+    view 0 (exact where the path is straight, to the chord's curvature for orbit)."""
+    rng_seed = 7
+    depth = {}
+    for b in (0.05, 0.1):
+        rng = np.random.default_rng(rng_seed)
+        extrinsics = trajectory_cameras(trajectory, 4, rng, baseline=(b, b))
+        depth[b] = extrinsics
+    # Identical first camera, so identical raw depth of view 0 ...
+    np.testing.assert_allclose(depth[0.05][0], depth[0.1][0], atol=1e-12)
+    # ... and the normalisation factor (mean distance of the other centres) doubles.
+    factors = []
+    for b in (0.05, 0.1):
+        centres = camera_centers(torch.from_numpy(depth[b]))
+        factors.append(float((centres[1:] - centres[:1]).norm(dim=-1).mean()))
+    tolerance = 5e-3 if trajectory == "orbit" else 1e-9
+    assert factors[1] / factors[0] == pytest.approx(2.0, rel=tolerance)
+
+
+def test_synthetic_baseline_is_deterministic_and_varies_per_sample():
+    a = SyntheticDataset(4, (28, 28), seed=3, trajectory="orbit", length=40)
+    b = SyntheticDataset(4, (28, 28), seed=3, trajectory="orbit", length=40)
+    torch.testing.assert_close(a[5]["extrinsics"], b[5]["extrinsics"])
+    assert a[5]["scale"] == b[5]["scale"]
+    varied = depth_scale_statistics(a, range(40))
+    fixed = depth_scale_statistics(
+        SyntheticDataset(4, (28, 28), seed=3, trajectory="orbit", baseline=(0.3, 0.3), length=40),
+        range(40),
+    )
+    # log-uniform over 10x has std ln(10) / sqrt(12) = 0.66; a fixed step leaves the scene's
+    # own spread only.
+    assert varied["log_spread"] > 0.45 and fixed["log_spread"] < 0.3, (varied, fixed)
+    assert varied["log_spread"] > 2 * fixed["log_spread"]
+    # The statistic is the spread of -log(mean normalised depth), by hand:
+    logs = [-math.log(float(a[i]["depths"][a[i]["valid"]].double().mean())) for i in range(40)]
+    assert varied["log_spread"] == pytest.approx(np.std(logs, ddof=1), rel=1e-9)
+    assert varied["mean_depth_l1"] > fixed["mean_depth_l1"]
+    assert varied["median_depth_l1"] <= varied["mean_depth_l1"] * 1.05
 
 
 def test_synthetic_depth_is_planar_z():

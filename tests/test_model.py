@@ -64,6 +64,31 @@ def test_backbone_is_frozen():
     assert not patches.requires_grad  # no graph is built through the backbone
 
 
+@pytest.mark.parametrize("trainable", ["patch_embed", "all"])
+def test_cpu_proxy_may_train_the_backbone(trainable):
+    """``model.backbone.trainable`` (CPU proxies only): the chosen part takes gradients and
+    changes under the optimiser, the rest stays exactly as it was."""
+    model = tiny("prope", f"model.backbone.trainable={trainable}").train()
+    backbone = model.aggregator.patch_embed
+    assert not backbone.training  # DINOv2 has no dropout; eval mode either way
+    patch = backbone.vit.patch_embed.proj.weight
+    block = backbone.vit.blocks[0].attn.qkv.weight
+    assert patch.requires_grad and block.requires_grad == (trainable == "all")
+    assert any(p is patch for p in model.trainable_parameters())
+    before = {k: v.clone() for k, v in backbone.state_dict().items()}
+    images, extrinsics, intrinsics = inputs(1, 2, (28, 28))
+    optimizer = torch.optim.AdamW(model.trainable_parameters(), lr=1e-2)
+    model(images, extrinsics, intrinsics)["depth"].mean().backward()
+    assert patch.grad is not None and patch.grad.abs().sum() > 0
+    optimizer.step()
+    after = backbone.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert "vit.patch_embed.proj.weight" in changed
+    assert ("vit.blocks.0.attn.qkv.weight" in changed) == (trainable == "all")
+    with pytest.raises(ValueError, match="trainable"):
+        tiny("prope", "model.backbone.trainable=some")
+
+
 def test_gradient_checkpointing_gives_the_same_gradients():
     images, extrinsics, intrinsics = inputs(1, 3, (28, 42))
     grads = []

@@ -13,17 +13,26 @@ from mvdepth.eval.study import RunSpec, Study, comparison_table, run_study
 def test_presets_expand_to_their_grids(tmp_path):
     small = Study.load("small_cpu")
     runs = small.runs(tmp_path)
-    assert len(runs) == 5 * 3 * 3
+    assert len(runs) == 8 * 3
+    # Seeds outside encodings: a study stopped part-way has whole seeds of every encoding.
+    assert [r.pe for r in runs[:8]] == small.pes and {r.seed for r in runs[:8]} == {0}
     first = runs[0]
-    assert first.run_dir == tmp_path / "trajectory-orbit" / "rope-seed0"
-    assert (
-        "pe=rope" in first.overrides and "data.train.0.options.trajectory=orbit" in first.overrides
-    )
-    assert {r.levels["trajectory"] for r in runs} == {"orbit", "pan", "dolly"}
+    assert first.run_dir == tmp_path / "none-seed0"
+    assert "pe=none" in first.overrides and "experiment=study_small" in first.overrides
+    trajectories = Study.load("trajectories").runs(tmp_path)
+    assert len(trajectories) == 4 * 3 * 5
+    assert {r.levels["trajectory"] for r in trajectories} == {
+        "orbit", "pan", "dolly", "truck", "random"
+    }  # fmt: skip
+    assert "data.val.0.options.trajectory=random" in trajectories[-1].overrides
+    controls = Study.load("proxy_controls").runs(tmp_path)
+    assert {r.levels["control"] for r in controls} == {"fixed_baseline", "frozen_backbone"}
+    assert "model.backbone.trainable=none" in controls[-1].overrides
     qk_vo = Study.load("ablation_qk_vo").runs(tmp_path)
     assert len(qk_vo) == 16 * 3
     assert "pe.qk=P+2D" in qk_vo[-1].overrides and "pe.vo=P+2D" in qk_vo[-1].overrides
-    assert len(Study.load("ablation_vo_camera").runs(tmp_path)) == 7 * 3
+    vo_camera = Study.load("ablation_vo_camera").runs(tmp_path)
+    assert len(vo_camera) == 9 * 3 and "pe.vo=none" in vo_camera[8].overrides
     assert Study.load("paper_depth").launch[:2] == ["accelerate", "launch"]
     ray_space = Study.load("ray_space").runs(tmp_path)
     assert len(ray_space) == 8 * 3 and "pe=ucpe_tadd" in ray_space[-1].overrides
@@ -112,3 +121,45 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
     assert (
         out / "trajectory-orbit" / "rope-seed0" / "eval" / "results.jsonl"
     ).read_text() == evaluated
+
+
+def test_study_small_is_the_camera_informative_proxy(tmp_path):
+    """experiment=study_small: varied baselines, at least 8 x 8 patches per view, a trainable
+    backbone (CPU proxy only); a few steps train it and the checkpoint resumes it."""
+    import torch
+    from hydra import compose, initialize_config_dir
+
+    from mvdepth.config import CONFIG_DIR
+    from mvdepth.model.backbone import PATCH_SIZE
+    from mvdepth.train.checkpoint import list_checkpoints
+    from mvdepth.train.trainer import Trainer
+
+    def config(*overrides):
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            return compose(
+                "train",
+                overrides=[
+                    "experiment=study_small", "pe=prope", f"run_dir={tmp_path}",
+                    "train.log_every=1", "data.val.0.items=2", *overrides,
+                ],
+            )  # fmt: skip
+
+    cfg = config("train.steps=2", "train.val_every=2", "train.save_every=2")
+    train, val = cfg.data.train[0].options, cfg.data.val[0].options
+    assert train.trajectory == val.trajectory == "orbit"
+    low, high = train.baseline
+    assert high / low >= 10 and list(val.baseline) == [low, high]
+    assert cfg.data.image_width // PATCH_SIZE >= 8
+    assert min(cfg.data.aspects) * cfg.data.image_width // PATCH_SIZE >= 8
+    assert cfg.model.backbone.trainable == "all"
+    trainer = Trainer(cfg)
+    summary = trainer.run()
+    assert summary["step"] == 2 and math.isfinite(summary["final"]["val/synthetic/l1"])
+    (checkpoint,) = list_checkpoints(tmp_path / "checkpoints")
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    assert "aggregator.patch_embed.vit.patch_embed.proj.weight" in state["model"]
+    # Resuming continues from the trained backbone, not from a fresh random one.
+    resumed = Trainer(config("train.steps=3", "train.val_every=3", "train.save_every=3"))
+    assert resumed.step == 2
+    key = "aggregator.patch_embed.vit.blocks.0.attn.qkv.weight"
+    torch.testing.assert_close(resumed.unwrapped.state_dict()[key], state["model"][key])

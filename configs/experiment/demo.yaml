@@ -2,8 +2,9 @@
 # Learns depth from procedural scenes on 2 CPU cores in about 6 minutes, no downloads:
 #   mvdepth-train experiment=demo
 # The tiny layout at width 64 (the test model's 32 learns too slowly to show much in 3k steps),
-# 4 views with a fixed orbit step, so that the normalised depth scale stays comparable across
-# samples, and a decay at the end of the schedule.
+# 4 views on orbits whose relative baseline varies per sample (as in experiment=study_small),
+# so that the cameras, not one image, tell the normalised depth scale, and a decay at the end
+# of the schedule.
 defaults:
   - override /model: tiny
   - override /pe: dppe_dual
@@ -21,13 +22,13 @@ data:
   train:
     - name: synthetic
       weight: 1.0
-      options: {trajectory: orbit, orbit_step: [0.3, 0.3], length: null, fov_degrees: [50, 70]}
+      options: {trajectory: orbit, baseline: [0.05, 1.0], length: null, fov_degrees: [50, 70]}
   val:
     - name: synthetic
       num_views: 4
       items: 32
       image_size: [84, 112]
-      options: {trajectory: orbit, orbit_step: [0.3, 0.3], fov_degrees: [50, 70]}
+      options: {trajectory: orbit, baseline: [0.05, 1.0], fov_degrees: [50, 70]}
 train:
   steps: 3000
   lr: 3.0e-4

@@ -1,6 +1,13 @@
 # @package _global_
-# One run of the small CPU PE study (configs/study/small_cpu.yaml): the demo's setting shrunk
-# to about a minute on 2 CPU cores. The study sets pe, seed, the trajectory and run_dir.
+# One run of the small CPU PE study (configs/study/small_cpu.yaml), <= 6 minutes on one core:
+#   OMP_NUM_THREADS=1 mvdepth-train experiment=study_small pe=prope seed=0
+# The camera-informative setting: orbits whose relative baseline (camera step / distance to
+# the scene) is drawn per sample over 20x, so the normalised depth scale is in the cameras and
+# not in any one image. 4 views of 112 x 112 (8 x 8 patches), width 64 in one head of 64 (the
+# paper's head dim, so every encoding has its full per-head layout), and, for this CPU proxy
+# only, a trainable backbone: a random frozen DINOv2 is a handicap the paper's pretrained one
+# is not (configs/study/proxy_controls.yaml measures both). Chosen by measurement: see
+# docs/study-small-cpu.md. The study sets pe, seed, run_dir and any factor's overrides.
 defaults:
   - override /model: tiny
   - override /pe: rope
@@ -8,26 +15,26 @@ defaults:
 
 name: study_small
 model:
-  backbone: {embed_dim: 64, num_heads: 4}
-  aggregator: {embed_dim: 64, num_heads: 4}
+  backbone: {embed_dim: 64, num_heads: 4, trainable: all}
+  aggregator: {embed_dim: 64, num_heads: 1}
 data:
-  image_width: 56
+  image_width: 112
   views: [4, 4]
-  aspects: [0.75, 1.0]
+  aspects: [1.0, 1.0]
   max_images: 8
   train:
     - name: synthetic
       weight: 1.0
-      options: {trajectory: orbit, orbit_step: [0.3, 0.3], length: null, fov_degrees: [50, 70]}
+      options: {trajectory: orbit, baseline: [0.05, 1.0], length: null, fov_degrees: [50, 70]}
   val:
     - name: synthetic
       num_views: 4
       items: 24
-      image_size: [42, 56]
-      options: {trajectory: orbit, orbit_step: [0.3, 0.3], fov_degrees: [50, 70]}
+      image_size: [112, 112]
+      options: {trajectory: orbit, baseline: [0.05, 1.0], fov_degrees: [50, 70]}
 train:
-  steps: 600
-  lr: 3.0e-4
+  steps: 800
+  lr: 1.0e-3
   min_lr: 1.0e-5
   warmup_steps: 30
   schedule: warmup_stable_decay

@@ -3,6 +3,7 @@ backbone:
   name: vits14_reg4
   weights: none   # a DINOv2 checkpoint path (dinov2_vits14_reg4_pretrain.pth), "timm", or none
   img_size: 518
+  trainable: none  # none (frozen DINOv2, the paper) | patch_embed | all: CPU proxies only
 aggregator:
   embed_dim: 384
   depth: 8

@@ -3,6 +3,7 @@ backbone:
   name: vits14_reg4
   weights: none
   img_size: 518
+  trainable: none  # none (frozen DINOv2, the paper) | patch_embed | all: CPU proxies only
   embed_dim: 32
   depth: 2
   num_heads: 2

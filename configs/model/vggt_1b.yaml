@@ -5,6 +5,7 @@ backbone:
   weights: none   # dinov2_vitl14_reg4_pretrain.pth, "timm", or none (e.g. when `weights` below
                   # is a converted VGGT checkpoint, which carries the backbone too)
   img_size: 518
+  trainable: none  # none (frozen DINOv2, the paper) | patch_embed | all: CPU proxies only
 aggregator:
   embed_dim: 1024
   depth: 24

@@ -1,5 +1,6 @@
 # The paper's Table 3: which camera components the value-output stream encodes (each +2D),
-# with qk = P+2D, on the small CPU setting with orbit trajectories:
+# with qk = P+2D, on the small CPU setting with orbit trajectories; Table 3's "None" column is
+# vo_2D (RoPE only, no camera), and vo_none leaves the value-output stream plain:
 #   python tools/study.py ablation_vo_camera --jobs 2 threads_per_run=1
 experiment: study_small
 pes:
@@ -10,5 +11,7 @@ pes:
   - {name: 'vo_K', qk: 'P+2D', vo: 'K+2D'}
   - {name: 'vo_R', qk: 'P+2D', vo: 'R+2D'}
   - {name: 'vo_t', qk: 'P+2D', vo: 't+2D'}
+  - {name: 'vo_2D', qk: 'P+2D', vo: '2D'}
+  - {name: 'vo_none', qk: 'P+2D', vo: 'none'}
 seeds: [0, 1, 2]
 metric: l1

@@ -1,14 +1,9 @@
-# The small CPU study: 5 encodings x 3 seeds x 3 camera trajectories, ~45 s per run on 2 cores.
-#   python tools/study.py small_cpu --jobs 1
-# orbit: rotation and translation change together (the case the paper says matters);
-# pan: rotation only (the normalisation falls back to the depth rule); dolly: translation only.
+# The small CPU PE study on the camera-informative synthetic setting (experiment=study_small:
+# orbits whose relative baseline varies 10x per sample, so only the cameras tell the normalised
+# depth scale): 8 encodings x 3 seeds, one run <= 6 minutes on one core:
+#   python tools/study.py small_cpu --jobs 2 threads_per_run=1
 experiment: study_small
-pes: [rope, gta, prope, dppe_tadd, dppe_dual]
+pes: [none, rope, gta, prope, dppe_tadd, dppe_dual, plucker, ucpe_tadd]
 seeds: [0, 1, 2]
-factors:
-  trajectory:
-    orbit: [data.train.0.options.trajectory=orbit, data.val.0.options.trajectory=orbit]
-    pan: [data.train.0.options.trajectory=pan, data.val.0.options.trajectory=pan]
-    dolly: [data.train.0.options.trajectory=dolly, data.val.0.options.trajectory=dolly]
 metric: l1
-ema: 0  # 600-step runs: the paper's 0.95 per 1k iterations would only add lag
+ema: 0  # short runs: the paper's 0.95 per 1k iterations would only add lag

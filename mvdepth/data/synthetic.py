@@ -11,7 +11,7 @@ Camera trajectories control how rotation and translation change together:
 - ``pan``: one centre, the view direction turns (rotation only);
 - ``dolly`` / ``truck``: one orientation, the centre moves along / across the view (translation
   only);
-- ``random``: independent random cameras looking near the centre;
+- ``random``: cameras spread in random directions around the first one, looking near the centre;
 - ``mixed``: one of the above per scene.
 """
 
@@ -34,26 +34,59 @@ Trajectory = Literal["orbit", "pan", "dolly", "truck", "random", "mixed"]
 TRAJECTORIES = ("orbit", "pan", "dolly", "truck", "random")
 _LIGHT = (np.array([0.4, -0.3, 0.85]) / np.linalg.norm([0.4, -0.3, 0.85])).astype(np.float32)
 _ROOM = 6.0  # half size of the room: every ray hits something
+_PARITY_RAY = (np.array([0.31, 0.42, 0.85]) / np.linalg.norm([0.31, 0.42, 0.85])).astype(np.float32)
+_CAMERA_TRIES = 20  # redraws of a trajectory whose cameras would sit inside or on an object
+_INSIDE = 5.5  # dolly and truck centres stay this close to the scene centre (inside the room)
+_MIN_START = 2.0  # ... and start at least this far from it
+DEFAULT_BASELINE = (0.05, 1.0)
+"""Relative baseline range of the trajectories (see :func:`trajectory_cameras`): an order of
+magnitude, so that the cameras carry the normalised depth scale."""
+
+
+def baseline_range(value) -> tuple[float, float]:
+    """Check a ``baseline`` option: ``(low, high)`` with ``0 < low <= high``."""
+    low, high = (float(v) for v in value)
+    if not 0 < low <= high:
+        raise ValueError(f"baseline must be (low, high) with 0 < low <= high, got {value!r}")
+    return low, high
+
+
+def draw_baseline(rng: np.random.Generator, baseline: tuple[float, float]) -> float:
+    """A relative baseline drawn log-uniformly from ``[low, high]`` (``low == high``: fixed)."""
+    low, high = baseline
+    return float(np.exp(rng.uniform(np.log(low), np.log(high)))) if high > low else low
 
 
 def trajectory_cameras(
     mode: str,
     num_views: int,
     rng: np.random.Generator,
-    orbit_step: tuple[float, float] = (0.15, 0.45),
+    baseline: tuple[float, float] = DEFAULT_BASELINE,
 ) -> np.ndarray:
-    """``(num_views, 4, 4)`` world-to-camera matrices for a trajectory ``mode``.
+    """``(num_views, 4, 4)`` world-to-camera matrices (OpenCV axes) for a trajectory ``mode``.
 
-    ``orbit_step``: range of the angle (radians) between consecutive orbit views.
+    ``baseline``: the range of the relative baseline ``b``, drawn log-uniformly once per sample:
+    the distance between consecutive camera centres (``orbit``, ``dolly``, ``truck``) or from
+    the first centre to each other one (``random``: in random directions, at the first one's
+    distance from the target), divided by the first camera's distance to the point it looks at.
+    After the scene normalisation (mean distance of the other centres to frame 0 = 1) the
+    depths scale like ``1 / b``, so a range of an order of magnitude makes the normalised depth
+    something the images alone cannot tell, and the cameras can. ``pan`` (one centre) ignores
+    it. ``dolly`` and ``truck`` keep every centre inside the room: a
+    start too far out for the whole path moves in, and a path longer than the room allows
+    gets smaller steps.
     """
+    b = draw_baseline(rng, baseline)
     radius = rng.uniform(3.0, 4.5)
     height = rng.uniform(-0.5, 1.5)
     azimuth = rng.uniform(0, 2 * np.pi)
-    start = np.array([radius * np.cos(azimuth), radius * np.sin(azimuth), height])
     target = rng.normal(0, 0.3, 3)
     k = np.arange(num_views)
     if mode == "orbit":
-        angles = azimuth + k * rng.uniform(*orbit_step) * rng.choice([-1, 1])
+        start = np.array([radius * np.cos(azimuth), radius * np.sin(azimuth), height])
+        # Chord between consecutive views = b * distance to the target.
+        chord = min(b * np.linalg.norm(start - target) / radius, 2.0)
+        angles = azimuth + k * 2 * np.arcsin(chord / 2) * rng.choice([-1, 1])
         return np.stack(
             [
                 look_at(np.array([radius * np.cos(a), radius * np.sin(a), height]), target)
@@ -61,6 +94,7 @@ def trajectory_cameras(
             ]
         )
     if mode == "pan":
+        start = np.array([radius * np.cos(azimuth), radius * np.sin(azimuth), height])
         base = target - start
         yaws = k * rng.uniform(0.08, 0.2) * rng.choice([-1, 1])
         cameras = []
@@ -70,21 +104,40 @@ def trajectory_cameras(
             cameras.append(look_at(start, start + turned))
         return np.stack(cameras)
     if mode in ("dolly", "truck"):
+        # The path spans (S - 1) * b * d; dolly backs away from the target, truck slides
+        # sideways (either way), so the farthest centre is about d * (1 + (S - 1) * b) out.
+        span = (num_views - 1) * b
+        radius = float(np.clip(_INSIDE / (1 + span), _MIN_START, radius))
+        b = min(b, (_INSIDE / radius - 1) / max(num_views - 1, 1))
+        start = np.array([radius * np.cos(azimuth), radius * np.sin(azimuth), height])
         first = look_at(start, target)
-        axis = first[2, :3] if mode == "dolly" else first[0, :3]  # camera z or x in world
-        step = rng.uniform(0.15, 0.35) * rng.choice([-1, 1])
+        distance = np.linalg.norm(start - target)
+        if mode == "dolly":
+            axis = -first[2, :3]  # backwards along the optical axis
+        else:
+            axis = first[0, :3] * rng.choice([-1, 1])  # along the camera's x
         cameras = np.repeat(first[None], num_views, axis=0)
         for i in k:
-            center = start + i * step * axis
-            cameras[i, :3, 3] = -first[:3, :3] @ center
+            cameras[i, :3, 3] = -first[:3, :3] @ (start + i * b * distance * axis)
         return cameras
     if mode == "random":
-        cameras = []
-        for _ in k:
-            direction = rng.normal(size=3)
-            direction[2] = abs(direction[2]) * 0.5
-            center = direction / np.linalg.norm(direction) * rng.uniform(2.5, 4.5)
-            cameras.append(look_at(center, rng.normal(0, 0.5, 3)))
+        direction = rng.normal(size=3)
+        direction[2] = abs(direction[2]) * 0.5
+        start = direction / np.linalg.norm(direction) * rng.uniform(2.5, 4.5)
+        distance = np.linalg.norm(start - target)
+        view = (start - target) / distance
+        # The other centres on the sphere of that distance around the target, each b * d from
+        # the first (turned by 2 asin(b / 2) about a random axis), so they stay as far out as
+        # the first one.
+        angle = 2 * np.arcsin(min(b, 2.0) / 2)
+        cameras = [look_at(start, target)]
+        for _ in k[1:]:
+            axis = np.cross(view, rng.normal(size=3))
+            axis /= np.linalg.norm(axis)
+            turned = view * np.cos(angle) + np.cross(axis, view) * np.sin(angle)
+            # Each view looks near the target, off by an amount that grows with the spread.
+            aim = target + rng.normal(0, 0.25 * b * distance, 3)
+            cameras.append(look_at(target + distance * turned, aim))
         return np.stack(cameras)
     raise ValueError(f"unknown trajectory {mode!r}; choose from {TRAJECTORIES + ('mixed',)}")
 
@@ -129,6 +182,17 @@ class SyntheticScene:
         frequency *= rng.uniform(1.5, 6.0, 2) / np.linalg.norm(frequency, axis=0)
         self.frequency = frequency.astype(np.float32)  # (3, 2): two world-space waves
         self.phase = rng.uniform(0, 2 * np.pi, (n, 2)).astype(np.float32)
+
+    def is_free(self, points: np.ndarray, clearance: float = 0.25) -> np.ndarray:
+        """``(N,)`` bool: ``points (N, 3)`` lie inside the room, outside every object, and at
+        least ``clearance`` from any surface (a camera there sees the scene, not an inside)."""
+        points = np.asarray(points, np.float32).reshape(-1, 3)
+        far = self.raycaster.compute_distance(o3d.core.Tensor(points)).numpy() >= clearance
+        # Ray parity: the closed room adds one crossing, every closed object around the point
+        # two, so an odd count means free space. Any fixed direction will do.
+        rays = np.concatenate([points, np.broadcast_to(_PARITY_RAY, points.shape)], axis=1)
+        crossings = self.raycaster.count_intersections(o3d.core.Tensor(rays)).numpy()
+        return far & (crossings % 2 == 1)
 
     def render(
         self,
@@ -207,8 +271,11 @@ class SyntheticDataset(Dataset):
         num_primitives: ``[low, high)`` objects per scene.
         fov_degrees: range of the horizontal field of view.
         raycast_threads: see :meth:`SyntheticScene.render`.
-        orbit_step: range of the angle (radians) between consecutive ``orbit`` views; a
-            narrow range makes the normalised depth range narrow too (the demo's easy setting).
+        baseline: ``(low, high)`` range of the relative camera baseline, drawn log-uniformly
+            per sample (see :func:`trajectory_cameras`). The default spans an order of
+            magnitude, so the normalised depth scale is in the cameras, not in any one image;
+            a fixed baseline (``low == high``) makes it nearly a function of one image, a
+            setting in which a camera-blind model loses nothing (the studies' negative control).
     """
 
     name = "synthetic"
@@ -223,7 +290,7 @@ class SyntheticDataset(Dataset):
         num_primitives: tuple[int, int] = (6, 14),
         fov_degrees: tuple[float, float] = (45.0, 75.0),
         raycast_threads: int | None = None,
-        orbit_step: tuple[float, float] = (0.15, 0.45),
+        baseline: tuple[float, float] = DEFAULT_BASELINE,
     ):
         modes = TRAJECTORIES if trajectory == "mixed" else trajectory
         modes = (modes,) if isinstance(modes, str) else tuple(modes)
@@ -243,7 +310,7 @@ class SyntheticDataset(Dataset):
         self.num_primitives = tuple(num_primitives)
         self.fov_degrees = tuple(fov_degrees)
         self.raycast_threads = raycast_threads
-        self.orbit_step = tuple(orbit_step)
+        self.baseline = baseline_range(baseline)
 
     def __len__(self) -> int:
         return self.length
@@ -268,7 +335,11 @@ class SyntheticDataset(Dataset):
         intrinsics = np.array(
             [[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]]
         )
-        extrinsics = trajectory_cameras(mode, num_views, rng, self.orbit_step)
+        for _ in range(_CAMERA_TRIES):  # deterministic: the redraws continue the item's stream
+            extrinsics = trajectory_cameras(mode, num_views, rng, self.baseline)
+            centers = -np.einsum("sji,sj->si", extrinsics[:, :3, :3], extrinsics[:, :3, 3])
+            if scene.is_free(centers).all():
+                break
         images = np.empty((num_views, 3, *size), np.float32)  # written channel-first once
         depths = np.empty((num_views, *size), np.float32)
         for i, e in enumerate(extrinsics):

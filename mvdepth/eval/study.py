@@ -83,7 +83,8 @@ class Study:
         return cls(**data)
 
     def runs(self, out: Path) -> list[RunSpec]:
-        """Every run of the grid, factors outermost, then encodings, then seeds."""
+        """Every run of the grid: factors outermost, then seeds, then encodings, so that a
+        study stopped part-way has every encoding of the first seeds (a paired comparison)."""
         names = list(self.factors)
         grids = [list(self.factors[n].items()) for n in names]
         runs = []
@@ -91,9 +92,9 @@ class Study:
             levels = {n: level for n, (level, _) in zip(names, combination, strict=True)}
             factor_overrides = [o for _, extra in combination for o in extra]
             folder = out.joinpath(*(f"{n}-{lv}" for n, lv in levels.items()))
-            for pe in self.pes:
-                label, pe_overrides = _pe_overrides(pe)
-                for seed in self.seeds:
+            for seed in self.seeds:
+                for pe in self.pes:
+                    label, pe_overrides = _pe_overrides(pe)
                     run_dir = folder / f"{label}-seed{seed}"
                     overrides = [
                         f"experiment={self.experiment}", *pe_overrides, f"seed={seed}",
@@ -196,44 +197,65 @@ def _eval_curve(run: RunSpec, metric: str) -> dict[int, float]:
     return curve
 
 
+REFERENCES = ("rope", "prope")
+"""The encodings every other one is compared with, paired by seed: VGGT's RoPE (is the camera
+worth having?) and PRoPE (is the decoupling worth having?)."""
+
+
 def comparison_table(runs: list[RunSpec], metric: str = "l1") -> str:
     """Markdown: per factor level, per PE, mean +- std over seeds at the final step and at
-    the best step (lowest mean over seeds), and the final difference to ``rope`` (paired by
-    seed)."""
+    the best step (lowest mean over seeds), and the final difference to each of
+    :data:`REFERENCES` (paired by seed, with its t)."""
     lines = []
     for group in sorted({r.group for r in runs}):
         members = [r for r in runs if r.group == group]
         stats = {}
         for pe in dict.fromkeys(r.pe for r in members):
-            curves = [c for c in (_eval_curve(r, metric) for r in members if r.pe == pe) if c]
+            curves = {r.seed: _eval_curve(r, metric) for r in members if r.pe == pe}
+            curves = {seed: curve for seed, curve in sorted(curves.items()) if curve}
             if curves:
-                steps = sorted(set.intersection(*(set(c) for c in curves)))
-                stats[pe] = (steps, np.array([[c[s] for s in steps] for c in curves]))
-        rope = stats["rope"][1][:, -1] if "rope" in stats else None  # seeds in the same order
+                steps = sorted(set.intersection(*(set(c) for c in curves.values())))
+                values = np.array([[c[s] for s in steps] for c in curves.values()])
+                stats[pe] = (steps, values, list(curves))
+        # Final values of the references by seed: differences are paired on common seeds.
+        references = {
+            name: dict(zip(stats[name][2], stats[name][1][:, -1], strict=True))
+            for name in REFERENCES
+            if name in stats
+        }
         rows = []
-        for pe, (steps, values) in stats.items():  # values: (seeds, steps)
+        for pe, (steps, values, seeds) in stats.items():  # values: (seeds, steps)
             ddof = 1 if len(values) > 1 else 0
             mean, std = values.mean(axis=0), values.std(axis=0, ddof=ddof)
             best = int(np.argmin(mean))
-            versus = "-" if pe == "rope" else _versus(values[:, -1], rope)
+            finals = dict(zip(seeds, values[:, -1], strict=True))
+            versus = [
+                "-" if pe == name else _versus(finals, references.get(name)) for name in REFERENCES
+            ]
             rows.append([
                 pe, len(values), f"{mean[-1]:.4f} ± {std[-1]:.4f}",
-                f"{mean[best]:.4f} ± {std[best]:.4f}", steps[best], versus,
+                f"{mean[best]:.4f} ± {std[best]:.4f}", steps[best], *versus,
             ])  # fmt: skip
-        headers = ["PE", "seeds", f"final {metric}", f"best {metric}", "best step", "final vs rope"]
+        headers = [
+            "PE", "seeds", f"final {metric}", f"best {metric}", "best step",
+            *(f"final vs {name}" for name in REFERENCES),
+        ]  # fmt: skip
         lines += [f"### {group}\n", markdown_table(headers, rows), ""]
     return "\n".join(lines)
 
 
-def _versus(values: np.ndarray, rope: np.ndarray | None) -> str:
-    """Mean difference to rope over the same seeds and the paired t statistic (runs of one seed
-    share their data stream, so pairing removes the seed-to-seed spread; with 3 seeds
-    |t| > 4.3 is p < 0.05)."""
-    if rope is None or len(rope) != len(values):
+def _versus(values: dict[int, float], reference: dict[int, float] | None) -> str:
+    """Mean difference to a reference on the seeds both have and the paired t statistic (runs
+    of one seed share their data stream, so pairing removes the seed-to-seed spread; with 3
+    seeds |t| > 4.3 is p < 0.05). The number of pairs follows in brackets when it is fewer
+    than the PE's seeds."""
+    common = sorted(set(values) & set(reference or {}))
+    if not common:
         return "-"
-    diff = values - rope
+    diff = np.array([values[seed] - reference[seed] for seed in common])
+    note = f" [{len(common)} seeds]" if len(common) < len(values) else ""
     if len(diff) < 2:
-        return f"{diff.mean():+.4f}"
+        return f"{diff.mean():+.4f}{note}"
     spread = diff.std(ddof=1) / math.sqrt(len(diff))
     t = diff.mean() / spread if spread > 0 else math.copysign(math.inf, diff.mean())
-    return f"{diff.mean():+.4f} (t = {t:+.1f})"
+    return f"{diff.mean():+.4f} (t = {t:+.1f}){note}"

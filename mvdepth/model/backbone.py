@@ -5,6 +5,11 @@ multiple of 14 (the 37 x 37 position embedding of a 518-pixel model is resampled
 antialiasing, which reproduces DINOv2's and VGGT's interpolation), and the final-normed patch
 tokens are returned. The backbone is frozen: no parameter takes gradients, it stays in eval mode
 under ``model.train()``, and its forward builds no autograd graph.
+
+One exception, for CPU proxies only (``trainable``): a small randomly initialised backbone
+gives random features that a few hundred steps cannot fix from the outside, so the CPU study
+may train its patch embedding (``patch_embed``) or all of it (``all``). The paper's presets
+keep DINOv2 frozen (``none``).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from torch import Tensor, nn
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 PATCH_SIZE = 14
+TRAINABLE = ("none", "patch_embed", "all")
 
 DINOV2_MODELS = {
     "vits14": "vit_small_patch14_dinov2",
@@ -64,6 +70,8 @@ class DinoBackbone(nn.Module):
         overrides: architecture overrides passed to timm (``embed_dim``, ``depth``,
             ``num_heads``) to build small backbones for tests; only with ``weights="none"`` or a
             matching file.
+        trainable: which part takes gradients: ``none`` (frozen, the paper's), ``patch_embed``
+            (the patch projection; gradients flow through the frozen blocks) or ``all``.
     """
 
     def __init__(
@@ -71,9 +79,13 @@ class DinoBackbone(nn.Module):
         name: str = "vitl14_reg4",
         weights: str | Path = "none",
         img_size: int = 518,
+        trainable: str = "none",
         **overrides,
     ):
         super().__init__()
+        if trainable not in TRAINABLE:
+            raise ValueError(f"backbone trainable must be one of {TRAINABLE}, got {trainable!r}")
+        self.trainable = trainable
         timm_name = DINOV2_MODELS.get(name, name)
         if not str(timm_name).startswith("vit_") or "dinov2" not in str(timm_name):
             raise ValueError(
@@ -108,7 +120,9 @@ class DinoBackbone(nn.Module):
         self.num_prefix_tokens = self.vit.num_prefix_tokens
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-        self.requires_grad_(False)
+        self.requires_grad_(trainable == "all")
+        if trainable == "patch_embed":
+            self.vit.patch_embed.requires_grad_(True)
         self.eval()
 
     def load_weights(self, path: str | Path) -> None:
@@ -121,15 +135,15 @@ class DinoBackbone(nn.Module):
             raise ValueError(f"{path}: does not match backbone {name}: {error}") from None
 
     def train(self, mode: bool = True) -> DinoBackbone:
-        """Stay in eval mode: the backbone is frozen."""
+        """Stay in eval mode (DINOv2's layers behave the same either way; frozen or not)."""
         return super().train(False)
 
-    @torch.no_grad()
     def forward(self, images: Tensor) -> Tensor:
         """``images (N, 3, H, W)`` in ``[0, 1]``, H and W multiples of 14 -> ``(N, P, C)`` tokens.
 
         ``P = (H / 14) * (W / 14)`` patch tokens, row-major, after the final LayerNorm.
         """
-        images = (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
-        tokens = self.vit.forward_features(images)
-        return tokens[:, self.num_prefix_tokens :]
+        with torch.set_grad_enabled(self.trainable != "none" and torch.is_grad_enabled()):
+            images = (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
+            tokens = self.vit.forward_features(images)
+            return tokens[:, self.num_prefix_tokens :]

@@ -1,0 +1,64 @@
+"""How much of a dataset's normalised depth the cameras carry: the depth-scale spread.
+
+After the scene normalisation (frame 0 the identity, mean distance of the other camera centres
+1) a sample's depths are its scene depths divided by the normalisation factor, the mean
+distance of the other centres. If that factor is a fixed multiple of the scene's depth, the
+normalised depth is nearly a function of one image and a camera-blind model loses nothing; if
+it varies, only the cameras tell the scale. :func:`depth_scale_statistics` measures this spread
+as the standard deviation of ``log(factor / mean scene depth)`` (``= -log`` of the sample's
+mean normalised depth) over samples, with the L1 of the best camera-blind constant predictors.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+
+def depth_scale_statistics(
+    dataset: Dataset, indices: Sequence[int], progress: bool = False
+) -> dict:
+    """Depth-scale statistics of the items ``indices`` of ``dataset``.
+
+    Items need ``depths (S, H, W)`` (normalised) and ``valid (S, H, W)``. Returns:
+
+    - ``samples``: the number of items read;
+    - ``log_spread``: std over samples of ``log(factor / mean scene depth)``;
+    - ``log_range``: its 5th to 95th percentile width (a ratio ``exp(log_range)`` between the
+      depth scales of the largest and smallest baselines);
+    - ``mean_depth``: the mean normalised depth over all valid pixels (the trainer's
+      ``mean_depth`` predictor);
+    - ``mean_depth_l1``: the L1 of predicting ``mean_depth`` everywhere (a sample pools its
+      valid pixels, samples are averaged, as in :mod:`mvdepth.eval.metrics`);
+    - ``median_depth_l1``: the same for the median of the per-sample medians, a constant closer
+      to the L1-optimal one.
+    """
+    from tqdm.auto import tqdm
+
+    logs, depths = [], []
+    for index in tqdm(indices, desc="samples", disable=not progress):
+        item = dataset[index]
+        values = item["depths"][item["valid"] & (item["depths"] > 0)].double()
+        if values.numel() == 0:
+            continue
+        logs.append(-math.log(float(values.mean())))
+        depths.append(values)
+    if not depths:
+        raise ValueError("depth_scale_statistics: no item has a valid depth pixel")
+    logs = np.array(logs)
+    total = torch.cat(depths)
+    mean = float(total.mean())
+    median = float(np.median([float(d.median()) for d in depths]))
+    low, high = np.percentile(logs, [5, 95])
+    return {
+        "samples": len(depths),
+        "log_spread": float(logs.std(ddof=1)) if len(logs) > 1 else 0.0,
+        "log_range": float(high - low),
+        "mean_depth": mean,
+        "mean_depth_l1": float(np.mean([float((d - mean).abs().mean()) for d in depths])),
+        "median_depth_l1": float(np.mean([float((d - median).abs().mean()) for d in depths])),
+    }

@@ -1,0 +1,61 @@
+"""How much of the synthetic setting's normalised depth only the cameras can tell.
+
+    python tools/scale_spread.py                      # orbit, fixed vs varied baseline
+    python tools/scale_spread.py --trajectories orbit pan dolly truck random --samples 200
+
+For each trajectory and baseline range, over ``--samples`` validation samples of the study's
+views and size: the std of log(normalisation factor / mean scene depth) and the L1 of the
+camera-blind constant predictors (see :mod:`mvdepth.data.statistics`). A Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from mvdepth.data.statistics import depth_scale_statistics
+from mvdepth.data.synthetic import SyntheticDataset
+from mvdepth.utils.markdown import markdown_table
+
+
+def _range(text: str) -> tuple[float, float]:
+    low, _, high = text.partition(":")
+    return float(low), float(high or low)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--trajectories", nargs="+", default=["orbit"])
+    parser.add_argument(
+        "--baselines", nargs="+", type=_range, default=[(0.3, 0.3), (0.05, 1.0)],
+        help="relative baseline ranges low:high (a single value: fixed)",
+    )  # fmt: skip
+    parser.add_argument("--samples", type=int, default=1000)
+    parser.add_argument("--views", type=int, default=4)
+    parser.add_argument("--size", type=int, nargs=2, default=(112, 112), metavar=("H", "W"))
+    parser.add_argument("--seed", type=int, default=1, help="dataset seed (1: the val split's)")
+    args = parser.parse_args()
+    rows = []
+    for trajectory in args.trajectories:
+        for baseline in args.baselines:
+            dataset = SyntheticDataset(
+                args.views, tuple(args.size), seed=args.seed, trajectory=trajectory,
+                baseline=baseline, length=args.samples, fov_degrees=(50, 70),
+            )  # fmt: skip
+            stats = depth_scale_statistics(dataset, range(args.samples), progress=True)
+            rows.append([
+                trajectory, f"{baseline[0]:g}-{baseline[1]:g}", stats["samples"],
+                f"{stats['log_spread']:.3f}", f"{stats['log_range']:.2f}",
+                f"{stats['mean_depth']:.3f}", f"{stats['mean_depth_l1']:.3f}",
+                f"{stats['median_depth_l1']:.3f}",
+            ])  # fmt: skip
+    headers = [
+        "trajectory", "baseline", "samples", "std log(factor/depth)", "5-95% width",
+        "mean depth", "mean-depth L1", "median-depth L1",
+    ]  # fmt: skip
+    print(markdown_table(headers, rows))
+
+
+if __name__ == "__main__":
+    main()
