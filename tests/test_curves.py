@@ -8,7 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mvdepth.eval.curves import aggregate, ema, load_runs, plot_pe_curves, summary_table
+from mvdepth.eval.curves import (
+    aggregate,
+    ema,
+    load_runs,
+    mean_depth_floor,
+    plot_pe_curves,
+    summary_table,
+)
 
 ROOT = Path(__file__).parents[1]
 
@@ -183,6 +190,21 @@ def test_plot_writes_png_and_pdf(tmp_path):
     assert (tmp_path / "one.png").is_file() and (tmp_path / "one.pdf").is_file()
     with pytest.raises(ValueError, match="no 'l1' validation rows for arkitscenes"):
         plot_pe_curves(runs, out=tmp_path / "x", datasets=["arkitscenes"])
+
+
+def test_mean_depth_floor_is_the_runs_last_baseline(tmp_path):
+    """The dashed line of the figure: each run's last logged mean-depth L1, averaged."""
+    rows = [
+        [{"step": 0, "val/co3d/l1": 3.0, "val/co3d/mean_depth_l1": 2.0},
+         {"step": 10, "val/co3d/l1": 1.0, "val/co3d/mean_depth_l1": 2.5}],
+        [{"step": 0, "val/co3d/l1": 3.0, "val/co3d/mean_depth_l1": 1.0},
+         {"step": 10, "val/co3d/l1": 1.0, "val/co3d/mean_depth_l1": 1.5}],
+    ]  # fmt: skip
+    runs = load_runs([write_run(tmp_path, "rope", seed, r) for seed, r in enumerate(rows)])
+    assert mean_depth_floor(runs, "co3d") == pytest.approx((2.5 + 1.5) / 2)
+    assert mean_depth_floor(runs, "megasynth") is None
+    paths = plot_pe_curves(runs, out=tmp_path / "floor", ema=0)
+    assert paths[0].stat().st_size > 10_000
 
 
 def test_summary_table_and_script(tmp_path):

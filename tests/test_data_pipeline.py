@@ -139,6 +139,11 @@ def test_synthetic_baseline_is_deterministic_and_varies_per_sample():
     assert varied["log_spread"] == pytest.approx(np.std(logs, ddof=1), rel=1e-9)
     assert varied["mean_depth_l1"] > fixed["mean_depth_l1"]
     assert varied["median_depth_l1"] <= varied["mean_depth_l1"] * 1.05
+    # Knowing each sample's scale is worth much more where the baseline varies.
+    assert (
+        varied["scale_oracle_l1"] / varied["mean_depth_l1"]
+        < fixed["scale_oracle_l1"] / (fixed["mean_depth_l1"])
+    )
 
 
 def test_synthetic_depth_is_planar_z():

@@ -5,7 +5,8 @@
 
 For each trajectory and baseline range, over ``--samples`` validation samples of the study's
 views and size: the std of log(normalisation factor / mean scene depth) and the L1 of the
-camera-blind constant predictors (see :mod:`mvdepth.data.statistics`). A Markdown table.
+camera-blind constant predictors and of an oracle that knows each sample's scale but not its
+shape (see :mod:`mvdepth.data.statistics`). A Markdown table.
 """
 
 from __future__ import annotations
@@ -48,11 +49,11 @@ def main() -> None:
                 trajectory, f"{baseline[0]:g}-{baseline[1]:g}", stats["samples"],
                 f"{stats['log_spread']:.3f}", f"{stats['log_range']:.2f}",
                 f"{stats['mean_depth']:.3f}", f"{stats['mean_depth_l1']:.3f}",
-                f"{stats['median_depth_l1']:.3f}",
+                f"{stats['median_depth_l1']:.3f}", f"{stats['scale_oracle_l1']:.3f}",
             ])  # fmt: skip
     headers = [
         "trajectory", "baseline", "samples", "std log(factor/depth)", "5-95% width",
-        "mean depth", "mean-depth L1", "median-depth L1",
+        "mean depth", "mean-depth L1", "median-depth L1", "scale-oracle L1",
     ]  # fmt: skip
     print(markdown_table(headers, rows))
 

@@ -35,7 +35,9 @@ def depth_scale_statistics(
     - ``mean_depth_l1``: the L1 of predicting ``mean_depth`` everywhere (a sample pools its
       valid pixels, samples are averaged, as in :mod:`mvdepth.eval.metrics`);
     - ``median_depth_l1``: the same for the median of the per-sample medians, a constant closer
-      to the L1-optimal one.
+      to the L1-optimal one;
+    - ``scale_oracle_l1``: the L1 of predicting each sample's own median depth everywhere: what
+      knowing the scale exactly, and nothing of the scene's shape, is worth.
     """
     from tqdm.auto import tqdm
 
@@ -61,4 +63,5 @@ def depth_scale_statistics(
         "mean_depth": mean,
         "mean_depth_l1": float(np.mean([float((d - mean).abs().mean()) for d in depths])),
         "median_depth_l1": float(np.mean([float((d - median).abs().mean()) for d in depths])),
+        "scale_oracle_l1": float(np.mean([float((d - d.median()).abs().mean()) for d in depths])),
     }

@@ -279,6 +279,19 @@ def _output_paths(out: str | Path) -> list[Path]:
     return [base.with_name(base.name + suffix) for suffix in (".png", ".pdf")]
 
 
+def mean_depth_floor(runs: Sequence[Run], dataset: str) -> float | None:
+    """The L1 any model must beat on ``dataset``: predicting the training mean depth everywhere
+    (the trainer logs it as ``val/<dataset>/mean_depth_l1`` beside each validation L1), at each
+    run's last validation, averaged over runs; ``None`` when no run logged it."""
+    last = [
+        values[-1]
+        for run in runs
+        for _, values in [run.curves.get(dataset, {}).get("mean_depth_l1", ((), ()))]
+        if len(values)
+    ]
+    return float(np.mean(last)) if last else None
+
+
 def plot_pe_curves(
     runs: Sequence[Run | str | Path],
     out: str | Path = "figures/pe_curves",
@@ -288,7 +301,8 @@ def plot_pe_curves(
     datasets: Sequence[str] | None = None,
 ) -> list[Path]:
     """One panel per validation dataset, one line per PE (mean over seeds of the EMA-smoothed
-    curves, ±1 std shaded when there are several seeds); ``runs`` are :class:`Run` objects or
+    curves, ±1 std shaded when there are several seeds) and, for the L1, a dashed line at the
+    L1 of predicting the training mean depth; ``runs`` are :class:`Run` objects or
     paths for :func:`load_runs`. Writes and returns ``out.png`` (150 dpi) and ``out.pdf``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -303,18 +317,27 @@ def plot_pe_curves(
     fig = Figure(figsize=(4.2 * len(names) + 1.6, 3.6), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(names), squeeze=False)[0]
+    baseline_drawn = False
     for ax, name in zip(axes, names, strict=True):
         for pe, agg in aggregate(loaded, name, metric, ema, ema_per).items():
             ax.plot(agg.steps, agg.mean, color=colours[pe], linewidth=1.6)
             if agg.n_seeds > 1:
                 low, high = agg.mean - agg.std, agg.mean + agg.std
                 ax.fill_between(agg.steps, low, high, color=colours[pe], alpha=0.2, linewidth=0)
+        floor = mean_depth_floor(loaded, name) if metric == "l1" else None
+        if floor is not None:
+            ax.axhline(floor, color="0.4", linestyle="--", linewidth=1.0)
+            baseline_drawn = True
         ax.set(title=name, xlabel="iteration")
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         ax.grid(alpha=0.3)
     axes[0].set_ylabel(f"validation {METRIC_LABELS.get(metric, metric)}")
     handles = [Line2D([], [], color=c, linewidth=1.6) for c in colours.values()]
-    fig.legend(handles, list(colours), loc="outside right upper", title="PE")
+    labels = list(colours)
+    if baseline_drawn:
+        handles.append(Line2D([], [], color="0.4", linestyle="--", linewidth=1.0))
+        labels.append("mean depth")
+    fig.legend(handles, labels, loc="outside right upper", title="PE")
     paths = _output_paths(out)
     paths[0].parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(paths[0], dpi=150)
