@@ -33,5 +33,9 @@ def test_ablation_config_takes_the_ray_options():
     )
     spec = resolve_encoding(OmegaConf.to_container(config))
     assert (spec.cameras, spec.rope_positions, spec.angle_scale) == ("ray", "angles", 2.0)
-    default = OmegaConf.to_container(OmegaConf.load(PE_CONFIGS / "ablation.yaml"))
-    assert resolve_encoding(default) == resolve_encoding({"qk": "P+2D", "vo": "P+2D"})
+    default = OmegaConf.to_container(OmegaConf.load(PE_CONFIGS / "ablation.yaml"), resolve=True)
+    # Named from its streams, so a run directory says what was trained.
+    assert default["name"] == "qk_P+2D__vo_P+2D"
+    assert resolve_encoding(default) == resolve_encoding(
+        {"name": "qk_P+2D__vo_P+2D", "qk": "P+2D", "vo": "P+2D"}
+    )

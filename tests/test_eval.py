@@ -113,7 +113,7 @@ def test_eval_reproduces_validation_and_resumes(trained_run, tmp_path, monkeypat
     def no_loading(*args, **kwargs):
         raise AssertionError("a finished checkpoint was evaluated again")
 
-    monkeypatch.setattr("mvdepth.train.checkpoint.load_model", no_loading)
+    monkeypatch.setattr("mvdepth.runs.load_model", no_loading)
     eval_cli.main([str(run_dir), "--out", str(out)])
     assert "checkpoint-00000002.pt" in capsys.readouterr().out
     # Other settings are new rows, not mixed with the old ones.

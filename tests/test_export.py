@@ -31,7 +31,7 @@ from mvdepth.export import (
 from mvdepth.export import cli as predict_cli
 from mvdepth.geometry import denormalize_extrinsics, normalize_scene
 from mvdepth.geometry.conventions import matrix_to_quaternion
-from mvdepth.train.checkpoint import seeded_model
+from mvdepth.runs import seeded_model
 from mvdepth.utils.io import save_safetensors_atomic
 
 SIZE = (84, 112)

@@ -131,7 +131,7 @@ def test_study_small_is_the_camera_informative_proxy(tmp_path):
 
     from mvdepth.config import CONFIG_DIR
     from mvdepth.model.backbone import PATCH_SIZE
-    from mvdepth.train.checkpoint import list_checkpoints
+    from mvdepth.runs import list_checkpoints
     from mvdepth.train.trainer import Trainer
 
     def config(*overrides):

@@ -1,6 +1,7 @@
 """Loss, schedules, checkpoints and the trainer (CPU, tiny model, synthetic data)."""
 
 import itertools
+import json
 import math
 import os
 import subprocess
@@ -13,8 +14,15 @@ from hydra import compose, initialize_config_dir
 
 from mvdepth.config import CONFIG_DIR
 from mvdepth.pe import ENCODINGS
+from mvdepth.runs import (
+    ResumeMismatchError,
+    config_differences,
+    drop_metrics_after,
+    list_checkpoints,
+    resolve_resume,
+    save_checkpoint,
+)
 from mvdepth.train import DepthLoss, gradient_loss, lr_multiplier, multi_scale_gradient_loss
-from mvdepth.train.checkpoint import list_checkpoints, resolve_resume, save_checkpoint
 from mvdepth.train.trainer import NonFiniteError, Trainer, resolve_precision
 
 ROOT = Path(__file__).parents[1]
@@ -181,6 +189,57 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path):
     a, b = weights(straight), weights(resumed)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert (tmp_path / "a" / "model.safetensors").is_file()
+
+
+def test_resume_refuses_a_config_that_trains_something_else(tmp_path):
+    """resume=auto compares the checkpoint's config with the requested one: a changed PE or
+    learning rate is refused naming every differing key; steps and cadence may change."""
+    Trainer(config(tmp_path, "pe=prope", "train.steps=2", "train.save_every=2")).run()
+    with pytest.raises(ResumeMismatchError) as error:
+        Trainer(config(tmp_path, "pe=rope", "train.steps=2", "train.lr=1e-3"))
+    message = str(error.value)
+    for key in ("pe.name: 'prope' -> 'rope'", "pe.qk", "pe.vo", "train.lr"):
+        assert key in message, message
+    assert "checkpoint-00000002.pt" in message and "(4 differing keys" in message
+    stored = (tmp_path / "config.yaml").read_text()
+    assert "name: prope" in stored  # the refused run rewrote nothing
+    resumed = Trainer(
+        config(tmp_path, "pe=prope", "train.steps=4", "train.log_every=2", "train.val_every=2")
+    )
+    assert resumed.step == 2
+    assert config_differences({"a": {"b": [1, 2]}, "c": 1}, {"a": {"b": [1, 3]}}, ["c"]) == [
+        ("a.b.1", 2, 3)
+    ]
+
+
+def test_resume_drops_metrics_rows_past_the_checkpoint(tmp_path):
+    """A run killed after logging steps its last checkpoint does not hold: the resumed run logs
+    them again, so they are dropped first and every step appears once."""
+    Trainer(config(tmp_path, "train.steps=4", "train.save_every=2", "train.val_every=2")).run()
+    (tmp_path / "checkpoints" / "checkpoint-00000004.pt").unlink()  # "killed" before step 4's save
+    (tmp_path / "model.safetensors").unlink()
+    resumed = Trainer(config(tmp_path, "train.steps=4", "train.save_every=2", "train.val_every=2"))
+    assert resumed.step == 2
+    resumed.run()
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    logged = [r["step"] for r in rows if "train/loss" in r]
+    validated = [r["step"] for r in rows if "val/synthetic/l1" in r]
+    assert logged == [1, 2, 3, 4] and validated == [0, 2, 4], (logged, validated)
+    assert drop_metrics_after(tmp_path / "metrics.jsonl", 4) == 0
+
+
+def test_cli_refuses_to_continue_another_pe_in_the_same_run_dir(tmp_path):
+    """The issue's case: two mvdepth-train commands with different PEs and one run_dir."""
+    base = [
+        str(Path(sys.executable).parent / "mvdepth-train"), "experiment=demo", "train.steps=1",
+        f"run_dir={tmp_path}", "data.val.0.items=1", "data.image_width=28", "data.max_images=2",
+        "data.views=[2,2]", "data.val.0.image_size=[28,28]", "train.tensorboard=false",
+    ]  # fmt: skip
+    first = subprocess.run([*base, "pe=prope"], capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr[-2000:]
+    second = subprocess.run([*base, "pe=rope"], capture_output=True, text=True, timeout=300)
+    assert second.returncode != 0
+    assert "pe.name: 'prope' -> 'rope'" in second.stderr, second.stderr[-2000:]
 
 
 def test_one_batch_overfits(tmp_path):

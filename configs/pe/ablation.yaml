@@ -5,7 +5,8 @@
 # | tadd | tadd(<KR|R>,<Kt|t>). See mvdepth/pe/spec.py.
 # Options: cameras frame|ray (UCPE's per-token ray frames; no K terms), rope_positions
 # grid|angles (RoPE on ray elevation/azimuth x angle_scale), ray_map none|plucker|camray.
-name: ""
+# The run is named from its streams (runs/<name>/qk_P+2D__vo_KR+2D-seed0); pe.name= renames it.
+name: qk_${.qk}__vo_${.vo}
 qk: P+2D
 vo: P+2D
 cameras: frame

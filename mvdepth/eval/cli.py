@@ -12,7 +12,7 @@ from pathlib import Path
 
 from mvdepth.eval.evaluate import UNITS, evaluate_checkpoints, markdown_tables
 from mvdepth.eval.metrics import ALIGNMENTS
-from mvdepth.train.checkpoint import list_checkpoints
+from mvdepth.runs import RunDir
 
 
 def checkpoints_of(path: Path) -> list[Path]:
@@ -21,9 +21,7 @@ def checkpoints_of(path: Path) -> list[Path]:
         return [path]
     if not path.is_dir():
         raise SystemExit(f"mvdepth-eval: {path} is neither a checkpoint nor a run directory")
-    found = list_checkpoints(path / "checkpoints")
-    if (path / "model.safetensors").is_file():
-        found.append(path / "model.safetensors")
+    found = RunDir(path).model_files()
     if not found:
         raise SystemExit(f"mvdepth-eval: {path} has no checkpoints/ and no model.safetensors")
     return found
@@ -41,10 +39,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda if available)")
     args = parser.parse_intermixed_args(argv)
     checkpoints = checkpoints_of(args.path)
-    run_dir = args.path if args.path.is_dir() else args.path.parent
-    if run_dir.name == "checkpoints":
-        run_dir = run_dir.parent
-    out = args.out or run_dir / "eval"
+    out = args.out or RunDir.of(args.path).eval
     rows = evaluate_checkpoints(
         checkpoints, out, overrides=tuple(args.overrides), alignment=args.alignment,
         max_depth=args.max_depth, items=args.items, units=tuple(args.units), device=args.device,

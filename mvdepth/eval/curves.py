@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 from omegaconf import OmegaConf
 
+from mvdepth.runs import RunDir
 from mvdepth.utils.io import read_jsonl
 
 METRIC_LABELS = {"l1": "L1 (normalised scale)"}
@@ -59,16 +60,17 @@ class Aggregate(NamedTuple):
 
 def _run_dirs(path: Path) -> list[Path]:
     """``path`` itself if it is a run directory, else every run directory below it."""
-    if (path / "metrics.jsonl").is_file():
+    run = RunDir(path)
+    if run.metrics.is_file():
         return [path]
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: no such run directory")
-    if (path / "config.yaml").is_file():
-        raise FileNotFoundError(f"{path}: run directory without metrics.jsonl")
-    found = sorted({p.parent for p in path.rglob("metrics.jsonl")})
+    if run.config.is_file():
+        raise FileNotFoundError(f"{path}: run directory without {run.metrics.name}")
+    found = sorted({p.parent for p in path.rglob(run.metrics.name)})
     if not found:
-        raise FileNotFoundError(f"{path}: no metrics.jsonl in or below it")
-    for config in sorted(path.rglob("config.yaml")):
+        raise FileNotFoundError(f"{path}: no {run.metrics.name} in or below it")
+    for config in sorted(path.rglob(run.config.name)):
         if not any(d == config.parent or d in config.parents for d in found):
             warnings.warn(
                 f"{config.parent}: config.yaml without metrics.jsonl, skipped", stacklevel=3
@@ -78,7 +80,7 @@ def _run_dirs(path: Path) -> list[Path]:
 
 def _read_config(run_dir: Path) -> tuple[str, int, str]:
     """``(pe.name, seed, name)`` from a run's ``config.yaml``."""
-    path = run_dir / "config.yaml"
+    path = RunDir(run_dir).config
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir}: run directory without config.yaml")
     try:
@@ -133,7 +135,7 @@ def load_runs(paths: Sequence[str | Path]) -> list[Run]:
     runs = []
     for run_dir in run_dirs:
         pe, seed, name = _read_config(run_dir)
-        runs.append(Run(run_dir, pe, seed, name, _read_curves(run_dir / "metrics.jsonl")))
+        runs.append(Run(run_dir, pe, seed, name, _read_curves(RunDir(run_dir).metrics)))
     _check_unique(runs)
     return runs
 

@@ -128,7 +128,7 @@ def evaluate_checkpoints(
     Rows already in ``out/results.jsonl`` for the same checkpoint and settings are not
     recomputed (resume); the tables are rewritten at the end.
     """
-    from mvdepth.train.checkpoint import load_model
+    from mvdepth.runs import load_model
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

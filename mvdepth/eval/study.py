@@ -27,7 +27,7 @@ from omegaconf import OmegaConf
 from mvdepth.config import CONFIG_DIR, apply_overrides
 from mvdepth.eval.evaluate import evaluate_checkpoints
 from mvdepth.pe import ENCODING_OPTIONS, resolve_encoding
-from mvdepth.train.checkpoint import list_checkpoints
+from mvdepth.runs import RunDir
 from mvdepth.utils.markdown import markdown_table
 
 STUDY_DIR = CONFIG_DIR / "study"
@@ -121,7 +121,7 @@ def _pe_overrides(pe) -> tuple[str, list[str]]:
 
 
 def is_complete(run: RunSpec) -> bool:
-    return (run.run_dir / "model.safetensors").is_file()
+    return RunDir(run.run_dir).complete
 
 
 def train_run(study: Study, run: RunSpec) -> tuple[RunSpec, int]:
@@ -157,9 +157,9 @@ def run_study(
     bar.close()
     done = [r for r in runs if is_complete(r)]
     for run in tqdm(done, desc="evaluating", disable=not progress):
-        checkpoints = list_checkpoints(run.run_dir / "checkpoints")
+        files = RunDir(run.run_dir)
         evaluate_checkpoints(
-            [*checkpoints, run.run_dir / "model.safetensors"], run.run_dir / "eval",
+            files.model_files(), files.eval,
             items=items, units=("normalised",),
         )  # fmt: skip
     table = comparison_table(done, study.metric)
@@ -182,7 +182,7 @@ def _eval_curve(run: RunSpec, metric: str) -> dict[int, float]:
     """``{step: value}`` of the run's evaluated checkpoints (final weights as the last step)."""
     from mvdepth.utils.io import read_jsonl
 
-    rows = read_jsonl(run.run_dir / "eval" / "results.jsonl")
+    rows = read_jsonl(RunDir(run.run_dir).eval / "results.jsonl")
     curve: dict[int, float] = {}
     final = None
     for r in rows:

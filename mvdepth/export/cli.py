@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda if available)")
     args = parser.parse_intermixed_args(argv)
 
-    from mvdepth.train.checkpoint import load_model
+    from mvdepth.runs import load_model
 
     try:
         views = load_posed_views(args.cameras, args.images)

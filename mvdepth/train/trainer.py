@@ -1,10 +1,9 @@
 """The training loop: one code path for CPU, one GPU, DDP and multi-node (Hugging Face accelerate).
 
 ``train(cfg)`` takes the composed Hydra config (``configs/train.yaml`` + an experiment) and
-runs it in ``cfg.run_dir``: ``checkpoints/`` (full state, atomic, the last ``train.keep``),
-``model.safetensors`` (weights-only export at the end), ``metrics.jsonl`` (one JSON object per
-log or validation event), ``curves.png`` (its plot, at the end), ``tensorboard/`` and
-``config.yaml``.
+runs it in ``cfg.run_dir`` (its layout: :mod:`mvdepth.runs`). ``resume=auto`` continues the
+newest checkpoint there, and refuses, naming the keys, when the requested config trains
+something else (:func:`mvdepth.runs.check_resume`).
 
 Determinism: the data stream is a pure function of ``(seed, epoch, position)`` (see
 :class:`mvdepth.data.DynamicBatchSampler`) and items of their key, so ``resume`` continues with
@@ -31,7 +30,10 @@ from mvdepth.config import options_of
 from mvdepth.data import DynamicBatchSampler, MixtureDataset, build_dataset, collate_views
 from mvdepth.eval.evaluate import build_val_sets, evaluate_dataset
 from mvdepth.geometry import validate_cameras
-from mvdepth.train.checkpoint import (
+from mvdepth.runs import (
+    RunDir,
+    check_resume,
+    drop_metrics_after,
     load_trainable_weights,
     resolve_resume,
     rng_state,
@@ -117,8 +119,8 @@ class Trainer:
         self.accelerator = Accelerator(mixed_precision=precision, cpu=not torch.cuda.is_available())
         self.device = self.accelerator.device
         self.main = self.accelerator.is_main_process
-        self.run_dir = Path(cfg.run_dir)
-        self.checkpoints = self.run_dir / "checkpoints"
+        self.run_dir = RunDir(cfg.run_dir)
+        self.checkpoints = self.run_dir.checkpoints
         self.model = seeded_model(cfg).to(self.device)
         # Batches are checked on the CPU before they move (check_first_batch and train_step),
         # so the forward never waits for the GPU to validate cameras.
@@ -154,8 +156,8 @@ class Trainer:
         self.data_epoch = self.sampler.epoch
         self.writer = None
         if self.main:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            (self.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+            self.run_dir.root.mkdir(parents=True, exist_ok=True)
+            self.run_dir.config.write_text(OmegaConf.to_yaml(cfg, resolve=True))
 
     # --- state ------------------------------------------------------------------------------
 
@@ -187,6 +189,7 @@ class Trainer:
         if path is None:
             return None
         state = torch.load(path, map_location="cpu", weights_only=False)
+        check_resume(state["config"], self.cfg, path)
         load_trainable_weights(self.unwrapped, state["model"], path)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -197,7 +200,12 @@ class Trainer:
         self.nonfinite = dict(state["nonfinite"])
         self.depth_stats = state["depth_stats"].clone()
         if self.main:
-            logger.info("resumed from %s at step %d", path, self.step)
+            # Rows logged after this checkpoint by the run that stopped are logged again.
+            dropped = drop_metrics_after(self.run_dir.metrics, self.step)
+            logger.info(
+                "resumed from %s at step %d (%d later metrics rows dropped)",
+                path, self.step, dropped,
+            )  # fmt: skip
         return path
 
     def save(self) -> Path | None:
@@ -341,11 +349,11 @@ class Trainer:
         if self.writer is None and self.cfg.train.get("tensorboard", True):
             from torch.utils.tensorboard import SummaryWriter
 
-            self.writer = SummaryWriter(str(self.run_dir / "tensorboard"))
+            self.writer = SummaryWriter(str(self.run_dir.tensorboard))
         for key, value in values.items():
             if self.writer is not None and isinstance(value, (int, float)):
                 self.writer.add_scalar(key, value, step)
-        append_jsonl(self.run_dir / "metrics.jsonl", [{"step": step, **values}])
+        append_jsonl(self.run_dir.metrics, [{"step": step, **values}])
 
     # --- the run ------------------------------------------------------------------------------
 
@@ -411,10 +419,10 @@ class Trainer:
         if self.main:
             save_safetensors_atomic(
                 {k: v.detach().cpu().contiguous() for k, v in self.unwrapped.state_dict().items()},
-                self.run_dir / "model.safetensors",
+                self.run_dir.model,
             )
-            if (self.run_dir / "metrics.jsonl").is_file():
-                plot_curves(self.run_dir / "metrics.jsonl", self.run_dir / "curves.png")
+            if self.run_dir.metrics.is_file():
+                plot_curves(self.run_dir.metrics, self.run_dir.curves)
         if self.writer is not None:
             self.writer.close()
         summary.update(step=self.step, nonfinite_steps=self.nonfinite["total"])

@@ -1,0 +1,306 @@
+"""The run directory: the one place that knows where a training run keeps what.
+
+A run directory (``run_dir``, written by :mod:`mvdepth.train.trainer`) holds
+
+- ``config.yaml``: the resolved config the run was (last) started with;
+- ``checkpoints/checkpoint-<step>.pt``: the full training state (trainable weights, optimiser,
+  scheduler, step, RNG states, data position, the config), written atomically, the last
+  ``train.keep`` kept;
+- ``model.safetensors``: all weights, written when the run finishes (a run is complete when
+  this file exists);
+- ``metrics.jsonl``: one JSON object per log or validation event, each step once;
+- ``curves.png``, ``tensorboard/``, ``eval/`` (the tables of ``mvdepth-eval``).
+
+Resuming (``resume=auto``) continues the newest checkpoint only when the requested config
+trains the same thing: :func:`check_resume` refuses every other difference, naming the keys.
+:func:`load_model` loads a model from a run, a checkpoint or a weights file.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from mvdepth.utils.io import atomic_path, read_jsonl, write_text_atomic
+
+_CHECKPOINT = re.compile(r"checkpoint-(\d+)\.pt$")
+
+RESUMABLE_KEYS = (
+    "run_dir",
+    "resume",
+    "train.steps",
+    "train.log_every",
+    "train.val_every",
+    "train.validate_at_start",
+    "train.save_every",
+    "train.keep",
+    "train.tensorboard",
+    "train.max_nonfinite",
+    "data.num_workers",
+)
+"""Config keys that may change when a run resumes: where it lives, how far it goes (steps, to
+extend a run), how often it logs, validates and saves, and the data workers. Any other
+difference trains something else and is refused (:func:`check_resume`)."""
+
+
+@dataclass(frozen=True)
+class RunDir:
+    """The paths of one run directory (see the module docstring)."""
+
+    root: Path
+
+    def __init__(self, root: str | Path):
+        object.__setattr__(self, "root", Path(root))
+
+    @property
+    def config(self) -> Path:
+        return self.root / "config.yaml"
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / "checkpoints"
+
+    @property
+    def model(self) -> Path:
+        return self.root / "model.safetensors"
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / "metrics.jsonl"
+
+    @property
+    def curves(self) -> Path:
+        return self.root / "curves.png"
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.root / "tensorboard"
+
+    @property
+    def eval(self) -> Path:
+        return self.root / "eval"
+
+    @property
+    def complete(self) -> bool:
+        """The run finished: its final weights exist."""
+        return self.model.is_file()
+
+    def list_checkpoints(self) -> list[Path]:
+        return list_checkpoints(self.checkpoints)
+
+    def model_files(self) -> list[Path]:
+        """Every checkpoint (oldest first), then the final weights if the run finished."""
+        return [*self.list_checkpoints(), *([self.model] if self.complete else [])]
+
+    @classmethod
+    def of(cls, path: str | Path) -> RunDir:
+        """The run directory of ``path``: the directory itself, or the run a checkpoint or a
+        ``model.safetensors`` belongs to."""
+        path = Path(path)
+        if path.is_dir():
+            return cls(path)
+        parent = path.parent
+        return cls(parent.parent if parent.name == "checkpoints" else parent)
+
+
+# --- checkpoints --------------------------------------------------------------------------------
+
+
+def save_checkpoint(state: dict, folder: str | Path, step: int, keep: int = 3) -> Path:
+    """Write ``state`` as ``folder/checkpoint-<step>.pt`` atomically (a kill during the save
+    leaves the previous checkpoints intact, never a truncated one under a checkpoint name);
+    keep the newest ``keep``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"checkpoint-{step:08d}.pt"
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+    for old in list_checkpoints(folder)[:-keep] if keep > 0 else []:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def list_checkpoints(folder: str | Path) -> list[Path]:
+    """Complete checkpoints in ``folder``, oldest first."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in folder.iterdir() if (m := _CHECKPOINT.search(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def resolve_resume(resume: str | None, folder: str | Path) -> Path | None:
+    """``None`` -> no resume; ``auto`` -> the newest checkpoint in ``folder`` (or none yet);
+    a path -> that file (an error naming it when it does not exist)."""
+    if resume in (None, "", "none", "null"):
+        return None
+    if resume == "auto":
+        found = list_checkpoints(folder)
+        return found[-1] if found else None
+    path = Path(resume)
+    if not path.is_file():
+        raise FileNotFoundError(f"resume checkpoint {path} does not exist")
+    return path
+
+
+def rng_state() -> dict:
+    """Every RNG a training step draws from (Python, numpy's global, torch, CUDA)."""
+    state = {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),  # noqa: NPY002 (third-party code may use it)
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])  # noqa: NPY002
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# --- resume integrity ---------------------------------------------------------------------------
+
+
+class ResumeMismatchError(ValueError):
+    """The requested config trains something other than the checkpoint to resume."""
+
+
+def _flatten(value, prefix: str = "") -> dict[str, object]:
+    if isinstance(value, DictConfig):
+        value = OmegaConf.to_container(value, resolve=True)
+    if isinstance(value, Mapping):
+        items = value.items()
+    elif isinstance(value, (list, tuple)):
+        items = enumerate(value)
+    else:
+        return {prefix: value}
+    flat = {}
+    for key, item in items:
+        flat.update(_flatten(item, f"{prefix}.{key}" if prefix else str(key)))
+    return flat or {prefix: value}
+
+
+def config_differences(
+    stored: Mapping | DictConfig, requested: Mapping | DictConfig, allowed: Sequence[str] = ()
+) -> list[tuple[str, object, object]]:
+    """``(key, stored value, requested value)`` of every leaf that differs, sorted by key
+    (``"<missing>"`` where one side lacks it); keys in ``allowed``, or below one, are ignored."""
+    old, new = _flatten(stored), _flatten(requested)
+    missing = "<missing>"
+    out = []
+    for key in sorted(set(old) | set(new)):
+        if any(key == a or key.startswith(a + ".") for a in allowed):
+            continue
+        if old.get(key, missing) != new.get(key, missing):
+            out.append((key, old.get(key, missing), new.get(key, missing)))
+    return out
+
+
+def check_resume(
+    stored: Mapping | DictConfig, requested: Mapping | DictConfig, source: str | Path
+) -> None:
+    """Refuse to resume ``source`` (a checkpoint) with a config that trains something else.
+
+    Raises:
+        ResumeMismatchError: naming every differing key with both values; only
+            :data:`RESUMABLE_KEYS` may change.
+    """
+    differences = config_differences(stored, requested, RESUMABLE_KEYS)
+    if differences:
+        listed = "; ".join(f"{key}: {old!r} -> {new!r}" for key, old, new in differences)
+        raise ResumeMismatchError(
+            f"{source} was trained with another config ({len(differences)} differing keys: "
+            f"{listed}). Use another run_dir for a different run, resume=null to start this "
+            f"one afresh, or change only {', '.join(RESUMABLE_KEYS)}"
+        )
+
+
+def drop_metrics_after(path: str | Path, step: int) -> int:
+    """Remove the rows of ``metrics.jsonl`` logged after ``step`` (by a run killed after its
+    last checkpoint, which the resumed run logs again); returns how many were dropped."""
+    path = Path(path)
+    if not path.is_file():
+        return 0
+    rows = read_jsonl(path)
+    kept = [row for row in rows if row.get("step", 0) <= step]
+    if len(kept) < len(rows):
+        write_text_atomic(path, "".join(json.dumps(row) + "\n" for row in kept))
+    return len(rows) - len(kept)
+
+
+# --- models from runs ---------------------------------------------------------------------------
+
+
+def seeded_model(cfg: DictConfig) -> torch.nn.Module:
+    """``build_model(cfg)`` after seeding every RNG with ``cfg.seed``: the model the trainer
+    starts from. Checkpoints hold only the trainable weights, so a randomly initialised frozen
+    backbone (``weights: none``, tests and the demo) is rebuilt identically from the seed."""
+    from accelerate.utils import set_seed
+
+    from mvdepth.model import build_model
+
+    set_seed(int(cfg.seed))
+    return build_model(cfg)
+
+
+def load_trainable_weights(model: torch.nn.Module, weights: dict, source: str | Path) -> None:
+    """Load a checkpoint's trainable weights; every trainable parameter must be there."""
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    lacking = sorted(trainable & set(missing))
+    if unexpected or lacking:
+        raise RuntimeError(
+            f"{source} does not match this model: missing {lacking[:5]}, "
+            f"unexpected {sorted(unexpected)[:5]}"
+        )
+
+
+def load_model(path: str | Path, overrides: Sequence[str] = ()):
+    """A trained model for inference: ``(model in eval mode, config, step)``.
+
+    ``path``: a ``checkpoint-<step>.pt`` (its config is inside), a ``model.safetensors`` with
+    the run's ``config.yaml`` beside it, or a run directory (its ``model.safetensors`` if the run
+    finished, else its newest checkpoint). ``overrides``: ``key=value`` config changes, e.g.
+    ``model.backbone.weights=/new/place/dinov2.pth`` after moving files.
+    """
+    from mvdepth.config import apply_overrides
+    from mvdepth.model.build import load_model_weights
+
+    path = Path(path)
+    if path.is_dir():
+        run = RunDir(path)
+        found = run.model_files()
+        if not found:
+            raise FileNotFoundError(f"{path}: no model.safetensors and no checkpoints/")
+        path = found[-1]
+    if not path.is_file():
+        raise FileNotFoundError(f"model file {path} does not exist")
+    if path.suffix == ".pt":
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if not isinstance(state, dict) or "model" not in state or "config" not in state:
+            raise ValueError(f"{path} is not an mvdepth training checkpoint")
+        cfg, step = OmegaConf.create(state["config"]), state["step"]
+    else:
+        config = RunDir.of(path).config
+        if not config.is_file():
+            raise FileNotFoundError(f"{path}: the run's config.yaml is not beside it ({config})")
+        cfg, step = OmegaConf.load(config), None
+    model = seeded_model(apply_overrides(cfg, overrides))
+    if path.suffix == ".pt":
+        load_trainable_weights(model, state["model"], path)
+    else:
+        load_model_weights(model, path)  # all weights, strictly
+    return model.eval(), cfg, step
