@@ -1,4 +1,4 @@
-"""Access to the Hydra configs in ``configs/`` for tools and tests (no Hydra app needed)."""
+"""Access to the Hydra configs in ``mvdepth/configs/`` for tools and tests (no Hydra app needed)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+"""The Hydra configs, shipped inside the package (an installed wheel has them too)."""
 
 
 def _group_file(group: str, name: str) -> Path:
@@ -26,7 +27,8 @@ def _group_file(group: str, name: str) -> Path:
 def load_config(
     model: str = "vggt_1b", pe: str = "rope", overrides: Sequence[str] = ()
 ) -> DictConfig:
-    """``{"model": configs/model/<model>.yaml, "pe": configs/pe/<pe>.yaml}`` plus dotlist overrides.
+    """``{"model": model/<model>.yaml, "pe": pe/<pe>.yaml}`` of :data:`CONFIG_DIR` plus dotlist
+    overrides.
 
     ``model`` and ``pe`` may also be paths to yaml files; overrides look like
     ``model.aggregator.depth=2`` or ``pe.vo=KR+2D``.

@@ -1,11 +1,10 @@
-from pathlib import Path
-
 import pytest
 from omegaconf import OmegaConf
 
+from mvdepth.config import CONFIG_DIR
 from mvdepth.pe import ENCODINGS, resolve_encoding
 
-PE_CONFIGS = Path(__file__).parents[1] / "configs" / "pe"
+PE_CONFIGS = CONFIG_DIR / "pe"
 
 
 @pytest.mark.parametrize("name", ENCODINGS)

@@ -29,7 +29,9 @@ def main() -> None:
     )
     parser.add_argument("input", help="VGGT checkpoint (.pt/.pth or .safetensors)")
     parser.add_argument("output", help="output .safetensors")
-    parser.add_argument("--model", default="vggt_1b", help="configs/model/<name>.yaml or a path")
+    parser.add_argument(
+        "--model", default="vggt_1b", help="mvdepth/configs/model/<name>.yaml or a path"
+    )
     args = parser.parse_args()
     cfg = load_config(args.model, "rope", ["model.backbone.weights=none", "model.weights=null"])
     with warnings.catch_warnings(), torch.device("meta"):

@@ -17,7 +17,9 @@ from mvdepth.model.summary import parameter_counts
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--model", default="vggt_1b", help="configs/model/<name>.yaml or a path")
+    parser.add_argument(
+        "--model", default="vggt_1b", help="mvdepth/configs/model/<name>.yaml or a path"
+    )
     parser.add_argument("--pe", default="rope")
     args = parser.parse_args()
     cfg = load_config(args.model, args.pe, ["model.backbone.weights=none", "model.weights=null"])

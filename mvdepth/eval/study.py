@@ -1,7 +1,7 @@
 """A PE study: a grid of encodings x seeds (x optional factors such as the camera trajectory),
 each trained, every checkpoint evaluated, then one comparison table and one curve figure.
 
-A study preset (``configs/study/<name>.yaml``) names the training experiment, the encodings
+A study preset (``mvdepth/configs/study/<name>.yaml``) names the training experiment, the encodings
 (preset names or ``{name, qk, vo}`` ablation points), the seeds, optional factors (each level a
 list of config overrides) and how to launch one run. Runs live in
 ``<out>/<factor levels>/<pe>-seed<seed>/``; a run whose ``model.safetensors`` exists is complete
@@ -66,7 +66,8 @@ class Study:
 
     @classmethod
     def load(cls, preset: str | Path, overrides: list[str] = ()) -> Study:
-        """``preset``: a name in ``configs/study/`` or a YAML path; ``overrides``: dotlist."""
+        """``preset``: a name in ``mvdepth/configs/study/`` or a YAML path; ``overrides``: a
+        dotlist."""
         path = Path(preset)
         if not path.suffix:
             path = STUDY_DIR / f"{preset}.yaml"

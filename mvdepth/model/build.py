@@ -1,4 +1,5 @@
-"""Build the model from a Hydra/OmegaConf config (``configs/model/*.yaml`` + ``configs/pe``)."""
+"""Build the model from a Hydra/OmegaConf config (``mvdepth/configs/model/*.yaml`` and
+``mvdepth/configs/pe``)."""
 
 from __future__ import annotations
 

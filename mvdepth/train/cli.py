@@ -2,7 +2,8 @@
 
 mvdepth-train experiment=demo
 mvdepth-train experiment=paper_depth pe=dppe_dual seed=1
-accelerate launch --config_file configs/accelerate/8gpu.yaml -m mvdepth.train.cli experiment=...
+accelerate launch --config_file mvdepth/configs/accelerate/8gpu.yaml -m mvdepth.train.cli \
+    experiment=...
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The training loop: one code path for CPU, one GPU, DDP and multi-node (Hugging Face accelerate).
 
-``train(cfg)`` takes the composed Hydra config (``configs/train.yaml`` + an experiment) and
+``train(cfg)`` takes the composed Hydra config (``mvdepth/configs/train.yaml`` + an experiment) and
 runs it in ``cfg.run_dir`` (its layout: :mod:`mvdepth.runs`). ``resume=auto`` continues the
 newest checkpoint there, and refuses, naming the keys, when the requested config trains
 something else (:func:`mvdepth.runs.check_resume`).

@@ -1,4 +1,4 @@
-# Training: `mvdepth-train experiment=demo` (configs/experiment/), any key overridable on the
+# Training: `mvdepth-train experiment=demo` (mvdepth/configs/experiment/), any key overridable on the
 # command line, e.g. `mvdepth-train experiment=paper_depth pe=dppe_dual seed=1`.
 defaults:
   - model: tiny

@@ -3,7 +3,7 @@
 # a frozen DINOv2 ViT-L/14-reg4, CO3D + MegaSynth + WildRGB-D + ARKitScenes, 2-24 views and 48
 # images per GPU, 240k iterations, AdamW 1e-4 (weight decay 0.05), warmup-stable without decay
 # (1k warmup, min 1e-6), L1 + 4-scale gradient loss. Switch only the PE to compare:
-#   accelerate launch --config_file configs/accelerate/8gpu.yaml -m mvdepth.train.cli \
+#   accelerate launch --config_file mvdepth/configs/accelerate/8gpu.yaml -m mvdepth.train.cli \
 #       experiment=paper_depth pe=dppe_dual seed=0
 defaults:
   - override /model: vggt_1b

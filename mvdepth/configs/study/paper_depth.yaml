@@ -4,5 +4,5 @@
 experiment: paper_depth
 pes: [rope, gta, prope, dppe_tadd, dppe_dual]
 seeds: [0, 1, 2]
-launch: [accelerate, launch, --config_file, configs/accelerate/8gpu.yaml, -m, mvdepth.train.cli]
+launch: [accelerate, launch, --config_file, mvdepth/configs/accelerate/8gpu.yaml, -m, mvdepth.train.cli]
 metric: l1

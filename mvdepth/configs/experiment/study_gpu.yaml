@@ -1,5 +1,5 @@
 # @package _global_
-# One run of the one-GPU study (configs/study/gpu_1x80gb.yaml): the small model with timm's
+# One run of the one-GPU study (mvdepth/configs/study/gpu_1x80gb.yaml): the small model with timm's
 # pretrained DINOv2 ViT-S/14-reg4 (frozen) at 224 pixels on the paper's mixture, 8k steps.
 defaults:
   - override /model: small

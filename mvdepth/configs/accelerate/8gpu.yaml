@@ -1,8 +1,8 @@
 # One node, 8 GPUs, DDP:
-#   accelerate launch --config_file configs/accelerate/8gpu.yaml -m mvdepth.train.cli \
+#   accelerate launch --config_file mvdepth/configs/accelerate/8gpu.yaml -m mvdepth.train.cli \
 #       experiment=paper_depth pe=dppe_dual
 # Several nodes: the same file with num_machines, machine_rank, main_process_ip/port set per node
-# (configs/accelerate/slurm.sh does this under SLURM), or pass them on the command line.
+# (mvdepth/configs/accelerate/slurm.sh does this under SLURM), or pass them on the command line.
 compute_environment: LOCAL_MACHINE
 distributed_type: MULTI_GPU
 num_machines: 1

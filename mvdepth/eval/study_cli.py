@@ -1,0 +1,43 @@
+"""``mvdepth-study``: encodings x seeds (x factors) trained, evaluated, tabulated and plotted.
+
+    mvdepth-study small_cpu                      # mvdepth/configs/study/small_cpu.yaml
+    mvdepth-study small_cpu --jobs 2 seeds=[0]   # overrides of the preset
+    mvdepth-study paper_depth --out runs/study-paper   # 8 GPUs per run (see the preset)
+
+(``python tools/study.py ...`` is the same command.)
+
+Writes ``<out>/table.md`` and ``<out>/curves*.png|pdf``; runs live below ``<out>``. Running the
+same command again skips finished runs and evaluations and resumes interrupted ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mvdepth.eval.study import Study, run_study
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="mvdepth-study",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("preset", help="a preset of mvdepth/configs/study/ or a YAML path")
+    parser.add_argument("overrides", nargs="*", help="changes to the preset, e.g. seeds=[0,1]")
+    parser.add_argument("--out", type=Path, help="study folder (default: runs/study-<name>)")
+    parser.add_argument("--jobs", type=int, default=1, help="runs trained at the same time")
+    parser.add_argument("--items", type=int, help="evaluate at most this many samples per set")
+    args = parser.parse_intermixed_args(argv)
+    study = Study.load(args.preset, args.overrides)
+    out = args.out or Path("runs") / f"study-{study.name}"
+    result = run_study(study, out, jobs=args.jobs, items=args.items)
+    print((out / "table.md").read_text())
+    print("figures:", ", ".join(str(p) for p in result["figures"]))
+    if result["failed"]:
+        raise SystemExit(f"{len(result['failed'])} run(s) failed: {result['failed']}")
+
+
+if __name__ == "__main__":
+    main()
