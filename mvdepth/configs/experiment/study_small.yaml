@@ -1,13 +1,15 @@
 # @package _global_
-# One run of the small CPU PE study (mvdepth/configs/study/small_cpu.yaml), <= 6 minutes on one core:
+# One run of the small CPU PE study (mvdepth/configs/study/small_cpu.yaml), about 6 minutes
+# on one core:
 #   OMP_NUM_THREADS=1 mvdepth-train experiment=study_small pe=prope seed=0
 # The camera-informative setting: orbits whose relative baseline (camera step / distance to
 # the scene) is drawn per sample over 20x, so the normalised depth scale is in the cameras and
 # not in any one image. 4 views of 112 x 112 (8 x 8 patches), width 64 in one head of 64 (the
 # paper's head dim, so every encoding has its full per-head layout), and, for this CPU proxy
-# only, a trainable backbone: a random frozen DINOv2 is a handicap the paper's pretrained one
-# is not (mvdepth/configs/study/proxy_controls.yaml measures both). Chosen by measurement: see
-# docs/study-small-cpu.md. The study sets pe, seed, run_dir and any factor's overrides.
+# only, a trainable backbone (small_cpu's results in docs/study-small-cpu.md were measured with
+# it; proxy_controls' frozen_backbone level did as well or better on seed 0, so the paper's
+# frozen backbone is the next candidate). The study sets pe, seed, run_dir and any factor's
+# overrides.
 defaults:
   - override /model: tiny
   - override /pe: rope
