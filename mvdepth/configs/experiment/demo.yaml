@@ -1,5 +1,5 @@
 # @package _global_
-# Learns depth from procedural scenes on 2 CPU cores in about 6 minutes, no downloads:
+# Learns depth from procedural scenes on 2 CPU cores (about 14 minutes here), no downloads:
 #   mvdepth-train experiment=demo
 # The tiny layout at width 64 (the test model's 32 learns too slowly to show much in 3k steps),
 # 4 views on orbits whose relative baseline varies per sample (as in experiment=study_small),
