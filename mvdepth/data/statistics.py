@@ -52,16 +52,22 @@ def depth_scale_statistics(
     if not depths:
         raise ValueError("depth_scale_statistics: no item has a valid depth pixel")
     logs = np.array(logs)
-    total = torch.cat(depths)
-    mean = float(total.mean())
-    median = float(np.median([float(d.median()) for d in depths]))
+    mean = float(torch.cat(depths).mean())
+    medians = [float(d.median()) for d in depths]
+    median = float(np.median(medians))
+
+    def l1(predictions) -> float:
+        """The samples' mean L1 of predicting one constant per sample."""
+        pairs = zip(depths, predictions, strict=True)
+        return float(np.mean([float((d - p).abs().mean()) for d, p in pairs]))
+
     low, high = np.percentile(logs, [5, 95])
     return {
         "samples": len(depths),
         "log_spread": float(logs.std(ddof=1)) if len(logs) > 1 else 0.0,
         "log_range": float(high - low),
         "mean_depth": mean,
-        "mean_depth_l1": float(np.mean([float((d - mean).abs().mean()) for d in depths])),
-        "median_depth_l1": float(np.mean([float((d - median).abs().mean()) for d in depths])),
-        "scale_oracle_l1": float(np.mean([float((d - d.median()).abs().mean()) for d in depths])),
+        "mean_depth_l1": l1([mean] * len(depths)),
+        "median_depth_l1": l1([median] * len(depths)),
+        "scale_oracle_l1": l1(medians),
     }
