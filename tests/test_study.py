@@ -26,7 +26,7 @@ def test_presets_expand_to_their_grids(tmp_path):
     }  # fmt: skip
     assert "data.val.0.options.trajectory=random" in trajectories[-1].overrides
     controls = Study.load("proxy_controls").runs(tmp_path)
-    assert {r.levels["control"] for r in controls} == {"fixed_baseline", "frozen_backbone"}
+    assert {r.levels["control"] for r in controls} == {"fixed_baseline", "trainable_backbone"}
     assert "model.backbone.trainable=none" in controls[-1].overrides
     qk_vo = Study.load("ablation_qk_vo").runs(tmp_path)
     assert len(qk_vo) == 16 * 3

@@ -1,15 +1,14 @@
 # @package _global_
-# One run of the small CPU PE study (mvdepth/configs/study/small_cpu.yaml), about 6 minutes
+# One run of the small CPU PE study (mvdepth/configs/study/small_cpu.yaml), about 3.5 minutes
 # on one core:
 #   OMP_NUM_THREADS=1 mvdepth-train experiment=study_small pe=prope seed=0
 # The camera-informative setting: orbits whose relative baseline (camera step / distance to
 # the scene) is drawn per sample over 20x, so the normalised depth scale is in the cameras and
 # not in any one image. 4 views of 112 x 112 (8 x 8 patches), width 64 in one head of 64 (the
-# paper's head dim, so every encoding has its full per-head layout), and, for this CPU proxy
-# only, a trainable backbone (small_cpu's results in docs/study-small-cpu.md were measured with
-# it; proxy_controls' frozen_backbone level did as well or better on seed 0, so the paper's
-# frozen backbone is the next candidate). The study sets pe, seed, run_dir and any factor's
-# overrides.
+# paper's head dim, so every encoding has its full per-head layout) and the paper's frozen
+# backbone: proxy_controls' frozen_backbone level learned as well as the trainable one and a run
+# is 40 % faster (docs/study-small-cpu.md shows both; the trainable variant is
+# model.backbone.trainable=all). The study sets pe, seed, run_dir and any factor's overrides.
 defaults:
   - override /model: tiny
   - override /pe: rope
@@ -17,7 +16,7 @@ defaults:
 
 name: study_small
 model:
-  backbone: {embed_dim: 64, num_heads: 4, trainable: all}
+  backbone: {embed_dim: 64, num_heads: 4, trainable: none}
   aggregator: {embed_dim: 64, num_heads: 1}
 data:
   image_width: 112
