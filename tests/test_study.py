@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mvdepth.eval import study as study_module
-from mvdepth.eval.study import RunSpec, Study, comparison_table, run_study
+from mvdepth.eval.study import RunResult, Study, comparison_table, run_study
 
 
 def test_presets_expand_to_their_grids(tmp_path):
@@ -27,7 +27,7 @@ def test_presets_expand_to_their_grids(tmp_path):
     assert "data.val.0.options.trajectory=random" in trajectories[-1].overrides
     controls = Study.load("proxy_controls").runs(tmp_path)
     assert {r.levels["control"] for r in controls} == {"fixed_baseline", "trainable_backbone"}
-    assert "model.backbone.trainable=none" in controls[-1].overrides
+    assert "model.backbone.trainable=all" in controls[-1].overrides
     qk_vo = Study.load("ablation_qk_vo").runs(tmp_path)
     assert len(qk_vo) == 16 * 3
     assert "pe.qk=P+2D" in qk_vo[-1].overrides and "pe.vo=P+2D" in qk_vo[-1].overrides
@@ -51,26 +51,19 @@ def test_presets_expand_to_their_grids(tmp_path):
         Study.load("nope")
 
 
-def fake_run(root, pe, seed, values):
-    run = RunSpec(pe, seed, {}, [], root / f"{pe}-seed{seed}")
-    (run.run_dir / "eval").mkdir(parents=True)
-    rows = [
-        {"checkpoint": f"c{step}", "step": step, "dataset": "synthetic", "units": "normalised",
-         "l1": value}
-        for step, value in zip((100, 200, 300), values, strict=True)
-    ]  # fmt: skip
-    rows.append({"checkpoint": "model.safetensors", "step": None, "dataset": "synthetic",
-                 "units": "normalised", "l1": values[-1]})  # fmt: skip
-    (run.run_dir / "eval" / "results.jsonl").write_text("\n".join(map(json.dumps, rows)))
-    return run
+def fake_result(pe, seed, values, levels=None):
+    """A recorded run whose checkpoints at steps 100, 200, 300 scored ``values``."""
+    scores = dict(zip((100, 200, 300), values, strict=True))
+    return RunResult(f"{pe}-seed{seed}", pe, seed, levels or {}, [f"pe={pe}"], "toy", "l1",
+                     scores, {})  # fmt: skip
 
 
-def test_comparison_table_by_hand(tmp_path):
+def test_comparison_table_by_hand():
     runs = [
-        fake_run(tmp_path, "rope", 0, [1.0, 0.8, 0.9]),
-        fake_run(tmp_path, "rope", 1, [1.2, 1.0, 1.1]),
-        fake_run(tmp_path, "prope", 0, [0.9, 0.6, 0.7]),
-        fake_run(tmp_path, "prope", 1, [1.1, 0.6, 0.5]),
+        fake_result("rope", 0, [1.0, 0.8, 0.9]),
+        fake_result("rope", 1, [1.2, 1.0, 1.1]),
+        fake_result("prope", 0, [0.9, 0.6, 0.7]),
+        fake_result("prope", 1, [1.1, 0.6, 0.5]),
     ]
     table = comparison_table(runs)
     std = np.std([0.9, 1.1], ddof=1)
@@ -122,10 +115,33 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
         out / "trajectory-orbit" / "rope-seed0" / "eval" / "results.jsonl"
     ).read_text() == evaluated
 
+    # The record alone carries the study: with the run folders gone, nothing is trained again
+    # and the table is the same.
+    record = out / "results.jsonl"
+    rows = [json.loads(line) for line in record.read_text().splitlines()]
+    assert [r["run"] for r in rows] == [
+        "trajectory-orbit/prope-seed0",
+        "trajectory-orbit/rope-seed0",
+    ]
+    assert rows[1]["scores"][-1][0] == 2 and "val" not in rows[1]["settings"][0]
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    moved = elsewhere / "results.jsonl"
+    record.rename(moved)
+    run_study(study, elsewhere, jobs=1, results=moved, progress=False)
+    assert (elsewhere / "table.md").read_text() == table
+    assert (elsewhere / "curves-trajectory-orbit.png").is_file()
+    # A row trained with other settings than the preset now asks for is refused, by name.
+    changed = Study.load(preset, ["threads_per_run=1", "seeds=[0]", "overrides=[train.steps=3]"])
+    with pytest.raises(
+        ValueError, match=r"results.jsonl: the row of trajectory-orbit/prope-seed0.*train.steps"
+    ):
+        run_study(changed, elsewhere, results=moved, progress=False)
+
 
 def test_study_small_is_the_camera_informative_proxy(tmp_path):
-    """experiment=study_small: varied baselines, at least 8 x 8 patches per view, a trainable
-    backbone (CPU proxy only); a few steps train it and the checkpoint resumes it."""
+    """experiment=study_small: varied baselines, at least 8 x 8 patches per view, the paper's
+    frozen backbone; a few steps train it and the checkpoint resumes it."""
     import torch
     from hydra import compose, initialize_config_dir
 
@@ -151,15 +167,15 @@ def test_study_small_is_the_camera_informative_proxy(tmp_path):
     assert high / low >= 10 and list(val.baseline) == [low, high]
     assert cfg.data.image_width // PATCH_SIZE >= 8
     assert min(cfg.data.aspects) * cfg.data.image_width // PATCH_SIZE >= 8
-    assert cfg.model.backbone.trainable == "all"
+    assert cfg.model.backbone.trainable == "none"
     trainer = Trainer(cfg)
     summary = trainer.run()
     assert summary["step"] == 2 and math.isfinite(summary["final"]["val/synthetic/l1"])
     (checkpoint,) = list_checkpoints(tmp_path / "checkpoints")
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    assert "aggregator.patch_embed.vit.patch_embed.proj.weight" in state["model"]
-    # Resuming continues from the trained backbone, not from a fresh random one.
+    assert not any(".vit." in key for key in state["model"])  # the frozen backbone is not stored
+    # Resuming continues from the trained weights.
     resumed = Trainer(config("train.steps=3", "train.val_every=3", "train.save_every=3"))
     assert resumed.step == 2
-    key = "aggregator.patch_embed.vit.blocks.0.attn.qkv.weight"
+    key = next(k for k in state["model"] if "frame_blocks" in k)
     torch.testing.assert_close(resumed.unwrapped.state_dict()[key], state["model"][key])

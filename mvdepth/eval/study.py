@@ -8,17 +8,24 @@ list of config overrides) and how to launch one run. Runs live in
 and skipped, an interrupted one resumes from its newest checkpoint (``resume=auto``), and the
 evaluation of finished checkpoints is never repeated (:mod:`mvdepth.eval.evaluate`). Each run is
 its own process, so one failing run is reported and the others go on.
+
+What the table and the figure need of a finished run (its checkpoints' scores and validation
+curves, a few kilobytes) is kept as one row of a results file (``<out>/results.jsonl`` unless
+another is named, e.g. one committed beside the study's write-up). A run with a row there counts
+as done even when its folder is gone, so a study spans sessions and machines by carrying that
+file alone; a row whose overrides differ from the preset's is refused, never reused.
 """
 
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import os
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +35,7 @@ from mvdepth.config import CONFIG_DIR, apply_overrides
 from mvdepth.eval.evaluate import evaluate_checkpoints
 from mvdepth.pe import ENCODING_OPTIONS, resolve_encoding
 from mvdepth.runs import RunDir
+from mvdepth.utils.io import read_jsonl, write_text_atomic
 from mvdepth.utils.markdown import markdown_table
 
 STUDY_DIR = CONFIG_DIR / "study"
@@ -45,7 +53,67 @@ class RunSpec:
 
     @property
     def group(self) -> str:
-        return "/".join(f"{k}={v}" for k, v in self.levels.items()) or "all"
+        return _group(self.levels)
+
+    @property
+    def settings(self) -> list[str]:
+        """The overrides that define what is trained (all but where it is written)."""
+        return [o for o in self.overrides if not o.startswith("run_dir=")]
+
+
+def _group(levels: dict[str, str]) -> str:
+    return "/".join(f"{k}={v}" for k, v in levels.items()) or "all"
+
+
+@dataclass
+class RunResult:
+    """What a study keeps of one finished run (a row of its results file).
+
+    ``run``: the run folder relative to the study folder; ``settings``: its overrides but the
+    run directory; ``scores``: ``{step: metric}`` of its evaluated checkpoints (the final
+    weights at the last step); ``curves``: the trainer's validation curves as
+    :class:`mvdepth.eval.curves.Run` holds them, ``{dataset: {metric: (steps, values)}}``."""
+
+    run: str
+    pe: str
+    seed: int
+    levels: dict[str, str]
+    settings: list[str]
+    name: str
+    metric: str
+    scores: dict[int, float]
+    curves: dict[str, dict[str, tuple[list[float], list[float]]]]
+
+    @property
+    def group(self) -> str:
+        return _group(self.levels)
+
+    def to_json(self) -> dict:
+        row = asdict(self)
+        row["scores"] = [[step, value] for step, value in sorted(self.scores.items())]
+        return row
+
+    @classmethod
+    def from_json(cls, row: dict) -> RunResult:
+        row = dict(row)
+        row["scores"] = {int(step): float(value) for step, value in row["scores"]}
+        row["curves"] = {
+            dataset: {metric: (list(steps), list(values)) for metric, (steps, values) in m.items()}
+            for dataset, m in row["curves"].items()
+        }
+        return cls(**row)
+
+    def as_curve_run(self):
+        """The :class:`mvdepth.eval.curves.Run` the figure draws."""
+        from mvdepth.eval.curves import Run
+
+        curves = {
+            dataset: {
+                metric: (np.asarray(s, float), np.asarray(v, float)) for metric, (s, v) in m.items()
+            }
+            for dataset, m in self.curves.items()
+        }
+        return Run(Path(self.run), self.pe, self.seed, self.name, curves)
 
 
 @dataclass
@@ -138,15 +206,81 @@ def train_run(study: Study, run: RunSpec) -> tuple[RunSpec, int]:
     return run, code
 
 
+def read_results(path: Path, runs: list[RunSpec], out: Path) -> dict[str, RunResult]:
+    """The rows of ``path`` that belong to ``runs`` (by folder), checked: a row recorded with
+    other settings than the run would now have raises, naming the row and what differs."""
+    expected = {_key(run, out): run for run in runs}
+    results = {}
+    for row in read_jsonl(path):
+        result = RunResult.from_json(row)
+        run = expected.get(result.run)
+        if run is None:
+            continue  # another preset's row, or a run no longer in the grid: kept, not used
+        if result.settings != run.settings:
+            changed = sorted(set(result.settings) ^ set(run.settings))
+            raise ValueError(
+                f"{path}: the row of {result.run} was trained with other settings than the "
+                f"study asks for now ({', '.join(changed)}); remove the row (and its run "
+                "folder) to train it again, or write the study elsewhere (--out, --results)"
+            )
+        results[result.run] = result
+    return results
+
+
+def _key(run: RunSpec, out: Path) -> str:
+    return run.run_dir.relative_to(out).as_posix()
+
+
+def collect_result(run: RunSpec, out: Path, metric: str) -> RunResult:
+    """The :class:`RunResult` of a finished, evaluated run folder."""
+    from mvdepth.eval.curves import load_runs
+
+    (loaded,) = load_runs([run.run_dir])
+    curves = {
+        dataset: {name: (steps.tolist(), values.tolist()) for name, (steps, values) in m.items()}
+        for dataset, m in loaded.curves.items()
+    }
+    return RunResult(
+        _key(run, out), run.pe, run.seed, run.levels, run.settings, loaded.name, metric,
+        _scores(run.run_dir, metric), curves,
+    )  # fmt: skip
+
+
+def _scores(run_dir: Path, metric: str) -> dict[int, float]:
+    """``{step: value}`` of the run's evaluated checkpoints (final weights as the last step)."""
+    rows = read_jsonl(RunDir(run_dir).eval / "results.jsonl")
+    scores: dict[int, float] = {}
+    final = None
+    for r in rows:
+        if "dataset" not in r or r["units"] != "normalised":
+            continue
+        if r["step"] is None:
+            final = r[metric]
+        else:
+            scores[int(r["step"])] = r[metric]
+    if final is not None and scores:
+        scores[max(scores)] = final  # the exported weights are the last checkpoint's
+    return scores
+
+
 def run_study(
-    study: Study, out: Path, *, jobs: int = 1, items: int | None = None, progress: bool = True
+    study: Study,
+    out: Path,
+    *,
+    jobs: int = 1,
+    items: int | None = None,
+    results: Path | None = None,
+    progress: bool = True,
 ) -> dict:
-    """Train what is missing, evaluate every checkpoint, write the table and the figure."""
+    """Train what is neither finished nor recorded, evaluate every finished checkpoint, record
+    the runs in ``results`` (default ``<out>/results.jsonl``), write the table and figures."""
     from tqdm.auto import tqdm
 
     out = Path(out)
+    results = Path(results) if results else out / "results.jsonl"
     runs = study.runs(out)
-    todo = [r for r in runs if not is_complete(r)]
+    recorded = read_results(results, runs, out)
+    todo = [r for r in runs if not is_complete(r) and _key(r, out) not in recorded]
     failed = []
     bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc="runs", disable=not progress)
     with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
@@ -156,46 +290,34 @@ def run_study(
                 failed.append(run)
                 bar.write(f"run {run.run_dir} failed (exit {code}); see its train.log")
     bar.close()
-    done = [r for r in runs if is_complete(r)]
-    for run in tqdm(done, desc="evaluating", disable=not progress):
+    for run in tqdm([r for r in runs if is_complete(r)], desc="evaluating", disable=not progress):
         files = RunDir(run.run_dir)
-        evaluate_checkpoints(
-            files.model_files(), files.eval,
-            items=items, units=("normalised",),
-        )  # fmt: skip
-    table = comparison_table(done, study.metric)
+        evaluate_checkpoints(files.model_files(), files.eval, items=items, units=("normalised",))
+        recorded[_key(run, out)] = collect_result(run, out, study.metric)
+    _write_results(results, recorded)
+    done = [recorded[_key(r, out)] for r in runs if _key(r, out) in recorded]
     figures = []
     if done:
         from mvdepth.eval.curves import plot_pe_curves
-
-        for group in sorted({r.group for r in done}):
-            members = [r.run_dir for r in done if r.group == group]
-            label = group.replace("/", "_").replace("=", "-")
-            stem = out / ("curves" if group == "all" else f"curves-{label}")
-            figures += plot_pe_curves(
-                members, out=stem, metric=study.metric, ema=study.ema, ema_per=study.ema_per
-            )
-    (out / "table.md").write_text(table)
+    for group in dict.fromkeys(r.group for r in done):
+        members = [r.as_curve_run() for r in done if r.group == group]
+        label = group.replace("/", "_").replace("=", "-")
+        stem = out / ("curves" if group == "all" else f"curves-{label}")
+        figures += plot_pe_curves(
+            members, out=stem, metric=study.metric, ema=study.ema, ema_per=study.ema_per
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(comparison_table(done, study.metric))
     return {"runs": len(runs), "failed": [str(r.run_dir) for r in failed], "figures": figures}
 
 
-def _eval_curve(run: RunSpec, metric: str) -> dict[int, float]:
-    """``{step: value}`` of the run's evaluated checkpoints (final weights as the last step)."""
-    from mvdepth.utils.io import read_jsonl
-
-    rows = read_jsonl(RunDir(run.run_dir).eval / "results.jsonl")
-    curve: dict[int, float] = {}
-    final = None
-    for r in rows:
-        if "dataset" not in r or r["units"] != "normalised":
-            continue
-        if r["step"] is None:
-            final = r[metric]
-        else:
-            curve[int(r["step"])] = r[metric]
-    if final is not None and curve:
-        curve[max(curve)] = final  # the exported weights are the last checkpoint's
-    return curve
+def _write_results(path: Path, results: dict[str, RunResult]) -> None:
+    """Rewrite ``path`` with ``results`` merged into the rows it has (rows of runs outside this
+    study are kept), atomically, one row per run folder, in folder order."""
+    rows = {row["run"]: row for row in read_jsonl(path)}
+    rows.update({key: result.to_json() for key, result in results.items()})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, "".join(json.dumps(rows[key]) + "\n" for key in sorted(rows)))
 
 
 REFERENCES = ("rope", "prope")
@@ -203,16 +325,16 @@ REFERENCES = ("rope", "prope")
 worth having?) and PRoPE (is the decoupling worth having?)."""
 
 
-def comparison_table(runs: list[RunSpec], metric: str = "l1") -> str:
+def comparison_table(runs: list[RunResult], metric: str = "l1") -> str:
     """Markdown: per factor level, per PE, mean +- std over seeds at the final step and at
     the best step (lowest mean over seeds), and the final difference to each of
     :data:`REFERENCES` (paired by seed, with its t)."""
     lines = []
-    for group in sorted({r.group for r in runs}):
+    for group in dict.fromkeys(r.group for r in runs):
         members = [r for r in runs if r.group == group]
         stats = {}
         for pe in dict.fromkeys(r.pe for r in members):
-            curves = {r.seed: _eval_curve(r, metric) for r in members if r.pe == pe}
+            curves = {r.seed: r.scores for r in members if r.pe == pe}
             curves = {seed: curve for seed, curve in sorted(curves.items()) if curve}
             if curves:
                 steps = sorted(set.intersection(*(set(c) for c in curves.values())))

@@ -3,11 +3,15 @@
     mvdepth-study small_cpu                      # mvdepth/configs/study/small_cpu.yaml
     mvdepth-study small_cpu --jobs 2 seeds=[0]   # overrides of the preset
     mvdepth-study paper_depth --out runs/study-paper   # 8 GPUs per run (see the preset)
+    mvdepth-study small_cpu --results docs/results/small_cpu.jsonl   # a committed record
 
 (``python tools/study.py ...`` is the same command.)
 
 Writes ``<out>/table.md`` and ``<out>/curves*.png|pdf``; runs live below ``<out>``. Running the
-same command again skips finished runs and evaluations and resumes interrupted ones.
+same command again skips finished runs and evaluations and resumes interrupted ones. Each
+finished run is also recorded in the results file (``<out>/results.jsonl`` unless ``--results``
+names another): a run recorded there is not trained again even if its folder is gone, so a study
+continues in another session or on another machine from that file alone.
 """
 
 from __future__ import annotations
@@ -29,10 +33,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, help="study folder (default: runs/study-<name>)")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at the same time")
     parser.add_argument("--items", type=int, help="evaluate at most this many samples per set")
+    parser.add_argument(
+        "--results", type=Path, help="the study's record (default: <out>/results.jsonl)"
+    )
     args = parser.parse_intermixed_args(argv)
     study = Study.load(args.preset, args.overrides)
     out = args.out or Path("runs") / f"study-{study.name}"
-    result = run_study(study, out, jobs=args.jobs, items=args.items)
+    result = run_study(study, out, jobs=args.jobs, items=args.items, results=args.results)
     print((out / "table.md").read_text())
     print("figures:", ", ".join(str(p) for p in result["figures"]))
     if result["failed"]:
