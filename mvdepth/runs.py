@@ -268,26 +268,36 @@ def load_trainable_weights(model: torch.nn.Module, weights: dict, source: str | 
         )
 
 
-def load_model(path: str | Path, overrides: Sequence[str] = ()):
-    """A trained model for inference: ``(model in eval mode, config, step)``.
-
-    ``path``: a ``checkpoint-<step>.pt`` (its config is inside), a ``model.safetensors`` with
-    the run's ``config.yaml`` beside it, or a run directory (its ``model.safetensors`` if the run
-    finished, else its newest checkpoint). ``overrides``: ``key=value`` config changes, e.g.
-    ``model.backbone.weights=/new/place/dinov2.pth`` after moving files.
-    """
-    from mvdepth.config import apply_overrides
-    from mvdepth.model.build import load_model_weights
-
+def model_file(path: str | Path) -> Path:
+    """The weights file that ``path`` stands for: a file as given, a run directory's
+    ``model.safetensors`` if the run finished, else its newest checkpoint."""
     path = Path(path)
     if path.is_dir():
-        run = RunDir(path)
-        found = run.model_files()
+        found = RunDir(path).model_files()
         if not found:
             raise FileNotFoundError(f"{path}: no model.safetensors and no checkpoints/")
         path = found[-1]
     if not path.is_file():
         raise FileNotFoundError(f"model file {path} does not exist")
+    return path
+
+
+def load_model(path: str | Path, overrides: Sequence[str] = ()):
+    """A trained model for inference: ``(model in eval mode, config, step)``.
+
+    ``path``: a ``checkpoint-<step>.pt`` (its config is inside), a ``model.safetensors`` with
+    the run's ``config.yaml`` beside it, or a run directory (its ``model.safetensors`` if the run
+    finished, else its newest checkpoint). ``overrides`` change the stored config as
+    :func:`mvdepth.config.compose` does (``pe=none``, ``model.backbone.weights=/new/place.pth``
+    after moving files). The run's weights are loaded into a model built without its original
+    weights files (``model.safetensors`` holds every weight; a checkpoint holds the trained ones,
+    so only the frozen parts' files are read), and a randomly initialised backbone, rebuilt from
+    the run's seed, is not warned about again.
+    """
+    from mvdepth.config import compose
+    from mvdepth.model.build import load_model_weights
+
+    path = model_file(path)
     if path.suffix == ".pt":
         state = torch.load(path, map_location="cpu", weights_only=False)
         if not isinstance(state, dict) or "model" not in state or "config" not in state:
@@ -298,7 +308,14 @@ def load_model(path: str | Path, overrides: Sequence[str] = ()):
         if not config.is_file():
             raise FileNotFoundError(f"{path}: the run's config.yaml is not beside it ({config})")
         cfg, step = OmegaConf.load(config), None
-    model = seeded_model(apply_overrides(cfg, overrides))
+    cfg = compose(overrides, base=cfg)
+    build = cfg.copy()
+    if path.suffix != ".pt":
+        build.model.weights = None
+        build.model.backbone.weights = None
+    elif build.model.backbone.get("weights", "none") == "none":
+        build.model.backbone.weights = None
+    model = seeded_model(build)
     if path.suffix == ".pt":
         load_trainable_weights(model, state["model"], path)
     else:

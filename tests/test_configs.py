@@ -1,4 +1,3 @@
-import pytest
 from omegaconf import OmegaConf
 
 from mvdepth.config import CONFIG_DIR
@@ -7,11 +6,18 @@ from mvdepth.pe import ENCODINGS, resolve_encoding
 PE_CONFIGS = CONFIG_DIR / "pe"
 
 
-@pytest.mark.parametrize("name", ENCODINGS)
-def test_every_preset_has_a_config_that_matches_it(name):
-    config = OmegaConf.to_container(OmegaConf.load(PE_CONFIGS / f"{name}.yaml"))
-    assert resolve_encoding(config) == resolve_encoding(name)
-    assert resolve_encoding(config).name == name
+def test_the_presets_are_the_pe_configs():
+    """Defined once: every file of configs/pe but the free ablation point is a preset, with the
+    streams the papers give (PRoPE's P on both, the authors' tAdd on v/o, VGGT's RoPE on q/k)."""
+    assert set(ENCODINGS) == {p.stem for p in PE_CONFIGS.glob("*.yaml")} - {"ablation"}
+    streams = {name: (str(resolve_encoding(name).qk), str(resolve_encoding(name).vo))
+               for name in ("rope", "gta", "prope", "dppe_tadd", "dppe_dual")}  # fmt: skip
+    assert streams == {
+        "rope": ("2D", "none"), "gta": ("Rt+2D", "Rt+2D"), "prope": ("KRt+2D", "KRt+2D"),
+        "dppe_tadd": ("KRt+2D", "tadd(KR,Kt)+2D"), "dppe_dual": ("dual(KRt)+2D", "dual(KRt)+2D"),
+    }  # fmt: skip
+    assert resolve_encoding("ucpe_tadd").cameras == "ray"
+    assert resolve_encoding("plucker").ray_map == "plucker"
 
 
 def test_ablation_config_takes_command_line_overrides():
@@ -38,3 +44,50 @@ def test_ablation_config_takes_the_ray_options():
     assert resolve_encoding(default) == resolve_encoding(
         {"name": "qk_P+2D__vo_P+2D", "qk": "P+2D", "vo": "P+2D"}
     )
+
+
+def test_compose_is_mvdepth_trains_config_and_changes_a_run_only_where_asked():
+    import pytest
+
+    from mvdepth.config import compose
+
+    run = compose(["experiment=study_small", "pe=prope", "train.steps=7"])
+    assert (run.name, run.pe.name, run.train.steps, run.data.image_width) == (
+        "study_small", "prope", 7, 112
+    )  # fmt: skip
+    # On a stored run config: a group choice replaces that node; dotted keys change that key.
+    changed = compose(["pe=rope", "data.val.0.items=3"], base=run)
+    assert changed.pe == compose(["pe=rope"]).pe and changed.data.val[0]["items"] == 3
+    assert (changed.train.steps, changed.name, changed.data.image_width) == (7, "study_small", 112)
+    # An experiment sets the nodes and keys its YAML names, nothing else.
+    demo = compose(["experiment=demo"], base=run)
+    assert (demo.name, demo.pe.name, demo.train.steps, demo.model.aggregator.num_heads) == (
+        "demo", "dppe_dual", 3000, 4
+    )  # fmt: skip
+    assert demo.seed == run.seed and demo.loss == run.loss
+    assert "weight" not in compose(["~data.train.0.weight"], base=run).data.train[0]
+    for bad, message in (
+        ("data.val.3.items=1", "has no 'data.val.3.items'"),
+        ("pe=bogus", "pe/bogus"),
+        ("~train.nothing", "no such key"),
+        ("steps", "steps"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            compose([bad], base=run)
+    with pytest.raises(ValueError, match="train.stepz"):
+        compose(["train.stepz=1"])
+
+
+def test_train_help_names_itself_and_lists_the_choosable_groups():
+    import subprocess
+    import sys
+
+    text = subprocess.run(
+        [sys.executable, "-m", "mvdepth.train.cli", "--help"],
+        capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    assert text.startswith("usage: mvdepth-train")
+    groups = text.split("Config groups")[1].split("PE presets")[0]
+    assert "experiment: demo, paper_depth" in groups and "pe: ablation, dppe_dual" in groups
+    assert "  study:" not in groups and "accelerate" not in groups
+    assert "prope      qk=KRt+2D        vo=KRt+2D" in text

@@ -11,7 +11,7 @@ import torch
 from conftest import random_cameras
 from safetensors.torch import save_file
 
-from mvdepth.config import load_config
+from mvdepth.config import compose
 from mvdepth.model import DinoBackbone, build_model
 from mvdepth.model.convert import convert_vggt_state_dict
 from mvdepth.pe import PEContext
@@ -24,7 +24,7 @@ ROOT = Path(__file__).parents[1]
 def quiet_build(model, pe, *overrides, meta=False):
     with warnings.catch_warnings(), torch.device("meta" if meta else "cpu"):
         warnings.simplefilter("ignore")
-        return build_model(load_config(model, pe, overrides))
+        return build_model(compose([f"model={model}", f"pe={pe}", *overrides]))
 
 
 def official_names_and_shapes() -> dict[str, tuple[int, ...]]:

@@ -9,7 +9,7 @@ from hydra import compose, initialize_config_dir
 
 from mvdepth.config import CONFIG_DIR
 from mvdepth.eval import cli as eval_cli
-from mvdepth.eval.metrics import METRICS, MetricMeans, alignment_scale, depth_metrics
+from mvdepth.metrics import METRICS, MetricMeans, alignment_scale, depth_metrics
 from mvdepth.train.trainer import Trainer
 from mvdepth.utils.io import read_jsonl
 
@@ -132,6 +132,12 @@ def test_eval_reproduces_validation_and_resumes(trained_run, tmp_path, monkeypat
         len(median) == 2
         and json.loads((out / "results.json").read_text())[0]["settings"]["alignment"] == "median"
     )
+    # A group choice as in mvdepth-train (pe=none: the cameras dropped at test time) is its own
+    # setting, never served from the rows of the run's own PE.
+    eval_cli.main([str(run_dir / "model.safetensors"), "--out", str(out), "pe=none"])
+    blind = [r for r in read_jsonl(out / "results.jsonl") if r.get("pe") == "none"]
+    assert len(blind) == 2 and blind[0]["settings"]["overrides"] == ["pe=none"]
+    assert blind[0]["l1"] != weights[0]["l1"]  # computed afresh (a little off: 4 steps' blocks)
 
 
 def test_eval_errors(tmp_path):
@@ -142,7 +148,7 @@ def test_eval_errors(tmp_path):
 
 
 def test_items_caps_every_validation_set():
-    from mvdepth.eval.evaluate import build_val_sets
+    from mvdepth.validation import build_val_sets
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("train", overrides=["experiment=demo"])
@@ -151,7 +157,7 @@ def test_items_caps_every_validation_set():
 
 
 def test_validation_samples_do_not_depend_on_the_run_seed():
-    from mvdepth.eval.evaluate import build_val_sets
+    from mvdepth.validation import build_val_sets
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         runs = [compose("train", overrides=["experiment=demo", f"seed={s}"]) for s in (0, 3)]

@@ -222,7 +222,7 @@ def test_bad_inputs(posed_scene, tiny_run, tmp_path):
     for view in views:
         view.extrinsics = views[0].extrinsics
     with pytest.raises(PredictInputError, match="coincide"):
-        predict_depth(torch.nn.Identity(), views)
+        predict_depth(torch.nn.Identity(), views, width=56)
     cloud = PointCloud(
         np.zeros((3, 3), np.float32), np.zeros((3, 3), np.uint8), np.full(3, np.nan, np.float32)
     )
@@ -241,3 +241,41 @@ def test_export_sample_tool(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     assert len(trimesh.load(tmp_path / "synthetic-0.ply").vertices) == 2 * 28 * 42
     assert (tmp_path / "synthetic-0_preview.png").is_file() and "synthetic-" in out.stdout
+
+
+def test_predict_reads_its_defaults_from_the_run(posed_scene, tiny_run, tmp_path, capsys):
+    """No --width: the training width (112 for experiment=demo); a width 4x off warns; the
+    run's weights load without the random-backbone warning; overrides go through the run's
+    config (pe=none); prediction.json names what was used; bad arguments stop before loading."""
+    import json
+    import warnings
+
+    root = posed_scene[0]
+    args = ["--images", str(root / "images"), "--cameras", str(root / "sparse")]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the backbone warning would fail here
+        predict_cli.main([str(tiny_run), *args, "--out", str(tmp_path / "a")])
+    record = json.loads((tmp_path / "a" / "prediction.json").read_text())
+    assert record["width"] == 112 and record["input_size"] == [84, 112]
+    assert record["weights"] == str((tiny_run / "model.safetensors").resolve())
+    assert record["views"] == ["view_0.png", "view_1.png", "view_2.png"]
+    assert record["pe"] == "dppe_dual" and record["cameras"] == str((root / "sparse").resolve())
+    assert "warning" not in capsys.readouterr().err
+    predict_cli.main(
+        [str(tiny_run), *args, "--out", str(tmp_path / "b"), "--width", "28", "pe=none"]
+    )
+    assert (
+        "--width 28 is 4.0x off the width this model was trained at (112" in capsys.readouterr().err
+    )
+    record = json.loads((tmp_path / "b" / "prediction.json").read_text())
+    assert record["width"] == 28 and record["pe"] == "none"
+    for bad, message in (
+        (["--width", "0"], "multiple of 14"),
+        (["--confidence-percentile", "100"], "confidence-percentile"),
+        (["--voxel-size", "-1"], "voxel-size"),
+        (["pe=bogus"], "pe/bogus"),
+    ):
+        with pytest.raises(SystemExit) as stopped:
+            predict_cli.main([str(tiny_run), *args, "--out", str(tmp_path / "c"), *bad])
+        assert message in f"{stopped.value.code} {capsys.readouterr().err}"
+        assert not (tmp_path / "c").exists()  # stopped before any output

@@ -6,7 +6,7 @@ import pytest
 import torch
 from conftest import random_cameras, random_rotations
 
-from mvdepth.config import load_config
+from mvdepth.config import compose
 from mvdepth.geometry import make_extrinsics
 from mvdepth.model import build_model
 from mvdepth.model.summary import parameter_counts
@@ -16,7 +16,7 @@ def tiny(pe="rope", *overrides):
     torch.manual_seed(0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        model = build_model(load_config("tiny", pe, list(overrides)))
+        model = build_model(compose(["model=tiny", f"pe={pe}", *overrides]))
     # Non-trivial special tokens and layer scales so that every part of the model matters.
     with torch.no_grad():
         for name, p in model.named_parameters():
@@ -212,7 +212,7 @@ def test_pe_blocks_selects_where_the_encoding_applies():
 def test_vggt_1b_parameter_counts():
     with warnings.catch_warnings(), torch.device("meta"):
         warnings.simplefilter("ignore")
-        model = build_model(load_config("vggt_1b", "dppe_tadd"))
+        model = build_model(compose(["model=vggt_1b", "pe=dppe_tadd"]))
     counts = parameter_counts(model)
     assert 0.935e9 < counts["total"] < 0.945e9, counts
     assert 0.300e9 < counts["backbone"] < 0.310e9, counts

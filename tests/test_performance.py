@@ -8,7 +8,7 @@ import torch
 
 from mvdepth.bench.guard import ShapeRecorder, square_shapes
 from mvdepth.bench.measure import PeakMemory, random_cameras
-from mvdepth.config import load_config
+from mvdepth.config import compose
 from mvdepth.model import build_model
 from mvdepth.pe import ENCODINGS
 from mvdepth.pe.reference import naive_multiview_attention
@@ -22,7 +22,7 @@ def tiny(pe: str):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.manual_seed(0)
-        return build_model(load_config("tiny", pe))
+        return build_model(compose(["model=tiny", f"pe={pe}"]))
 
 
 def inputs(frames: int):

@@ -146,7 +146,7 @@ def test_study_small_is_the_camera_informative_proxy(tmp_path):
     from hydra import compose, initialize_config_dir
 
     from mvdepth.config import CONFIG_DIR
-    from mvdepth.model.backbone import PATCH_SIZE
+    from mvdepth.geometry.camera import PATCH_SIZE
     from mvdepth.runs import list_checkpoints
     from mvdepth.train.trainer import Trainer
 
@@ -179,3 +179,16 @@ def test_study_small_is_the_camera_informative_proxy(tmp_path):
     assert resumed.step == 2
     key = next(k for k in state["model"] if "frame_blocks" in k)
     torch.testing.assert_close(resumed.unwrapped.state_dict()[key], state["model"][key])
+
+
+def test_study_takes_the_training_overrides(tmp_path):
+    """pe=/seed= pick one cell of the grid; other keys that are not the preset's reach every run
+    and are checked by composing the training config before anything runs."""
+    study = Study.load("small_cpu", ["pe=prope", "seed=2", "model=small", "train.steps=5"])
+    (run,) = study.runs(tmp_path)
+    assert (run.pe, run.seed) == ("prope", 2)
+    assert run.overrides[-2:] == ["model=small", "train.steps=5"]
+    with pytest.raises(ValueError, match="train.stepz"):
+        Study.load("small_cpu", ["train.stepz=5"])
+    with pytest.raises(ValueError, match="model/huge"):
+        Study.load("small_cpu", ["model=huge"])

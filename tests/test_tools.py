@@ -53,8 +53,8 @@ def test_data_tools_index_splits_and_bench(tmp_path):
     (tmp_path / "m" / "split_0" / "broken" / "hanwen").mkdir(parents=True)
     (tmp_path / "m" / "split_0" / "broken" / "hanwen" / "opencv_cameras.json").write_text("{")
     cache = str(tmp_path / "cache")
-    text = run("build_index.py", "--dataset", "megasynth", "--root", str(tmp_path / "m"),
-               "--cache-dir", cache)  # fmt: skip
+    text = run("build_index.py", "data=paper", f"data.train.1.root={tmp_path / 'm'}", "data.val=[]",
+               "--only", "megasynth", "--cache-dir", cache)  # fmt: skip
     assert "megasynth: 4 scenes, 16 frames" in text and "skipped 1 scenes" in text
     assert "broken" in text and "unreadable JSON" in text
     text = run("make_splits.py", "--dataset", "megasynth", "--root", str(tmp_path / "m"),

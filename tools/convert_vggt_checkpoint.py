@@ -16,7 +16,7 @@ import warnings
 
 import torch
 
-from mvdepth.config import load_config
+from mvdepth.config import compose
 from mvdepth.model import build_model
 from mvdepth.model.backbone import load_state_dict_file
 from mvdepth.model.convert import convert_vggt_state_dict
@@ -30,10 +30,12 @@ def main() -> None:
     parser.add_argument("input", help="VGGT checkpoint (.pt/.pth or .safetensors)")
     parser.add_argument("output", help="output .safetensors")
     parser.add_argument(
-        "--model", default="vggt_1b", help="mvdepth/configs/model/<name>.yaml or a path"
+        "--model", default="vggt_1b", help="a model preset (mvdepth/configs/model/)"
     )
     args = parser.parse_args()
-    cfg = load_config(args.model, "rope", ["model.backbone.weights=none", "model.weights=null"])
+    cfg = compose(
+        [f"model={args.model}", "pe=rope", "model.backbone.weights=none", "model.weights=null"]
+    )
     with warnings.catch_warnings(), torch.device("meta"):
         warnings.simplefilter("ignore")
         model = build_model(cfg)

@@ -10,7 +10,7 @@ import warnings
 
 import torch
 
-from mvdepth.config import load_config
+from mvdepth.config import compose
 from mvdepth.model import build_model
 from mvdepth.model.summary import parameter_counts
 
@@ -18,11 +18,18 @@ from mvdepth.model.summary import parameter_counts
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument(
-        "--model", default="vggt_1b", help="mvdepth/configs/model/<name>.yaml or a path"
+        "--model", default="vggt_1b", help="a model preset (mvdepth/configs/model/)"
     )
     parser.add_argument("--pe", default="rope")
     args = parser.parse_args()
-    cfg = load_config(args.model, args.pe, ["model.backbone.weights=none", "model.weights=null"])
+    cfg = compose(
+        [
+            f"model={args.model}",
+            f"pe={args.pe}",
+            "model.backbone.weights=none",
+            "model.weights=null",
+        ]
+    )
     with warnings.catch_warnings(), torch.device("meta"):
         warnings.simplefilter("ignore")  # the random-backbone warning: no weights are needed here
         model = build_model(cfg)

@@ -17,7 +17,7 @@ import torch
 from tqdm.auto import tqdm
 
 from mvdepth.bench.measure import PeakMemory, random_cameras, time_call
-from mvdepth.config import load_config
+from mvdepth.config import compose
 from mvdepth.model import build_model
 from mvdepth.train.loss import DepthLoss
 
@@ -80,7 +80,7 @@ def bench_config(
     overrides = [f"model.aggregator.gradient_checkpointing={checkpointing}"]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a random backbone costs what a trained one does
-        model = build_model(load_config(model_name, pe, overrides)).to(device)
+        model = build_model(compose([f"model={model_name}", f"pe={pe}", *overrides])).to(device)
     model.check_cameras = False
     if compile:
         model.aggregator.compile_blocks()

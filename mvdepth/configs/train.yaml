@@ -45,5 +45,6 @@ hydra:
   run:
     dir: ${run_dir}
   job:
+    name: mvdepth-train
     chdir: false
   output_subdir: null

@@ -14,6 +14,7 @@ replaced).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from torch.utils.data import Dataset
@@ -64,6 +65,29 @@ def build_dataset(
     )
 
 
+def configured_datasets(cfg, names: Sequence[str] | None = None) -> list[tuple[str, str, dict]]:
+    """The datasets with files that a training config reads: ``(name, root, options)`` of each
+    distinct ``cfg.data.train`` and ``cfg.data.val`` entry (the procedural ``synthetic`` has no
+    files), in config order; ``names`` keeps only those datasets (each must be there)."""
+    from mvdepth.config import data_entries, options_of
+
+    found: dict[str, tuple[str, str, dict]] = {}
+    for entry in [*data_entries(cfg, "train"), *data_entries(cfg, "val")]:
+        if entry.name == "synthetic":
+            continue
+        options = options_of(entry)
+        key = repr((entry.name, str(entry.root), sorted(options.items())))
+        found.setdefault(key, (str(entry.name), str(entry.root), options))
+    datasets = list(found.values())
+    if names is not None:
+        missing = sorted(set(names) - {name for name, _, _ in datasets})
+        if missing:
+            present = sorted({name for name, _, _ in datasets}) or "none"
+            raise ValueError(f"datasets {missing} are not in the config's data (it has {present})")
+        datasets = [d for d in datasets if d[0] in names]
+    return datasets
+
+
 __all__ = [
     "DATASETS",
     "LOADERS",
@@ -74,4 +98,5 @@ __all__ = [
     "SceneIndex",
     "build_dataset",
     "collate_views",
+    "configured_datasets",
 ]

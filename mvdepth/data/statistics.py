@@ -33,7 +33,7 @@ def depth_scale_statistics(
     - ``mean_depth``: the mean normalised depth over all valid pixels (the trainer's
       ``mean_depth`` predictor);
     - ``mean_depth_l1``: the L1 of predicting ``mean_depth`` everywhere (a sample pools its
-      valid pixels, samples are averaged, as in :mod:`mvdepth.eval.metrics`);
+      valid pixels, samples are averaged, as in :mod:`mvdepth.metrics`);
     - ``median_depth_l1``: the same for the median of the per-sample medians, a constant closer
       to the L1-optimal one;
     - ``scale_oracle_l1``: the L1 of predicting each sample's own median depth everywhere: what

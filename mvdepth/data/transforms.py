@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from mvdepth.geometry import crop_intrinsics, resize_intrinsics
-from mvdepth.model.backbone import PATCH_SIZE
+from mvdepth.geometry.camera import PATCH_SIZE
 
 VGGT_WIDTH = 518
 ASPECT_RANGE = (0.33, 1.0)

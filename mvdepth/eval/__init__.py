@@ -1,21 +1,14 @@
-"""Evaluation: depth metrics, validation of checkpoints into tables (``mvdepth-eval``), and the
-paper-style PE comparison curves (``tools/plot_curves.py``)."""
+"""Evaluation: checkpoints into tables (``mvdepth-eval``), the PE studies and the paper-style
+comparison curves (``tools/plot_curves.py``); the metrics are :mod:`mvdepth.metrics`, the
+validation sets :mod:`mvdepth.validation`."""
 
 from mvdepth.eval.curves import aggregate, ema, load_runs, plot_pe_curves
-from mvdepth.eval.evaluate import UNITS, evaluate_checkpoints, evaluate_dataset
-from mvdepth.eval.metrics import ALIGNMENTS, METRICS, MetricMeans, alignment_scale, depth_metrics
+from mvdepth.eval.evaluate import evaluate_checkpoints
 
 __all__ = [
-    "ALIGNMENTS",
-    "METRICS",
-    "UNITS",
-    "MetricMeans",
     "aggregate",
-    "alignment_scale",
-    "depth_metrics",
     "ema",
     "evaluate_checkpoints",
-    "evaluate_dataset",
     "load_runs",
     "plot_pe_curves",
 ]

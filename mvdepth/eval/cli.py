@@ -10,9 +10,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mvdepth.eval.evaluate import UNITS, evaluate_checkpoints, markdown_tables
-from mvdepth.eval.metrics import ALIGNMENTS
+from mvdepth.eval.evaluate import evaluate_checkpoints, markdown_tables
+from mvdepth.metrics import ALIGNMENTS
 from mvdepth.runs import RunDir
+from mvdepth.validation import UNITS
 
 
 def checkpoints_of(path: Path) -> list[Path]:

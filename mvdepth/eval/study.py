@@ -24,14 +24,15 @@ import math
 import os
 import subprocess
 import sys
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 from omegaconf import OmegaConf
 
-from mvdepth.config import CONFIG_DIR, apply_overrides
+from mvdepth.config import CONFIG_DIR, apply_overrides, compose
 from mvdepth.eval.evaluate import evaluate_checkpoints
 from mvdepth.pe import ENCODING_OPTIONS, resolve_encoding
 from mvdepth.runs import RunDir
@@ -133,23 +134,40 @@ class Study:
     threads_per_run: int | None = None
 
     @classmethod
-    def load(cls, preset: str | Path, overrides: list[str] = ()) -> Study:
-        """``preset``: a name in ``mvdepth/configs/study/`` or a YAML path; ``overrides``: a
-        dotlist."""
+    def load(cls, preset: str | Path, overrides: Sequence[str] = ()) -> Study:
+        """``preset``: a name in ``mvdepth/configs/study/`` or a YAML path. ``overrides``: the
+        preset's own keys (``seeds=[0]``, ``experiment=demo``, ``pes=[rope,prope]``), ``pe=X`` and
+        ``seed=N`` for a grid of that one encoding or seed, and any other ``mvdepth-train``
+        override (``model=small``, ``train.steps=100``), which every run gets; the composed
+        training config is checked here, so a bad override fails before any run starts."""
         path = Path(preset)
         if not path.suffix:
             path = STUDY_DIR / f"{preset}.yaml"
         if not path.is_file():
             known = sorted(p.stem for p in STUDY_DIR.glob("*.yaml"))
             raise FileNotFoundError(f"study preset {preset!r} not found; known: {known}")
+        own, training = [], []
+        for override in overrides:
+            key, _, value = override.partition("=")
+            if key == "pe":
+                own.append(f"pes=[{value}]")
+            elif key == "seed":
+                own.append(f"seeds=[{value}]")
+            elif key in {f.name for f in fields(cls)}:
+                own.append(override)
+            else:
+                training.append(override)
         cfg = OmegaConf.load(path)
-        apply_overrides(cfg, overrides)
+        apply_overrides(cfg, own)
         data = OmegaConf.to_container(cfg, resolve=True)
         data.setdefault("name", path.stem)
         missing = {"experiment", "pes", "seeds"} - set(data)
         if missing:
             raise ValueError(f"{path}: a study needs {sorted(missing)}")
-        return cls(**data)
+        data["overrides"] = [*data.get("overrides", []), *training]
+        study = cls(**data)
+        compose([f"experiment={study.experiment}", *study.overrides])  # raises naming a bad one
+        return study
 
     def runs(self, out: Path) -> list[RunSpec]:
         """Every run of the grid: factors outermost, then seeds, then encodings, so that a

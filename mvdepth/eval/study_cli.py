@@ -2,6 +2,7 @@
 
     mvdepth-study small_cpu                      # mvdepth/configs/study/small_cpu.yaml
     mvdepth-study small_cpu --jobs 2 seeds=[0]   # overrides of the preset
+    mvdepth-study small_cpu pe=prope seed=0 train.steps=100   # one cell, a training override
     mvdepth-study paper_depth --out runs/study-paper   # 8 GPUs per run (see the preset)
     mvdepth-study small_cpu --results docs/results/small_cpu.jsonl   # a committed record
 
@@ -29,7 +30,11 @@ def main(argv: list[str] | None = None) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("preset", help="a preset of mvdepth/configs/study/ or a YAML path")
-    parser.add_argument("overrides", nargs="*", help="changes to the preset, e.g. seeds=[0,1]")
+    parser.add_argument(
+        "overrides",
+        nargs="*",
+        help="the preset's keys (seeds=[0,1]), pe=/seed= for one cell, or training overrides",
+    )
     parser.add_argument("--out", type=Path, help="study folder (default: runs/study-<name>)")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at the same time")
     parser.add_argument("--items", type=int, help="evaluate at most this many samples per set")

@@ -2,11 +2,18 @@
 
 mvdepth-predict runs/demo/dppe_dual-seed0 --images photos/ --cameras sparse/0 --out pred/
 mvdepth-predict model.safetensors --images photos/ --cameras transforms.json --out pred/
+mvdepth-predict RUN --images ... --cameras ... --out ... pe=none   # overrides of the run's config
+
+The model, PE and input width come from the run (its training width unless --width is given);
+overrides change the run's stored config as in mvdepth-train. Writes prediction.json beside the
+outputs: the weights used, the width, the cameras file and the views in order.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 from pathlib import Path
 
 import torch
@@ -15,23 +22,30 @@ from mvdepth.export.cameras import CameraFormatError
 from mvdepth.export.pointcloud import EmptyCloudError
 from mvdepth.export.predict import (
     PredictInputError,
+    input_width,
     load_posed_views,
     predict_depth,
+    prediction_record,
     write_prediction,
 )
+from mvdepth.utils.io import write_text_atomic
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="mvdepth-predict", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="mvdepth-predict",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("model", type=Path, help="run directory, checkpoint or model.safetensors")
-    parser.add_argument("overrides", nargs="*", help="config changes, e.g. model.backbone.weights=")
+    parser.add_argument("overrides", nargs="*", help="config changes, e.g. pe=none")
     parser.add_argument("--images", type=Path, required=True, help="folder of the images")
     parser.add_argument(
         "--cameras", type=Path, required=True,
         help="COLMAP sparse model folder, nerfstudio transforms.json or mvdepth camera JSON",
     )  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="output folder")
-    parser.add_argument("--width", type=int, default=518, help="model input width (VGGT: 518)")
+    parser.add_argument("--width", type=int, help="model input width (default: the training width)")
     parser.add_argument(
         "--confidence-percentile", type=float, default=30.0,
         help="drop cloud points below this percentile of confidence (0 keeps all)",
@@ -39,28 +53,47 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--voxel-size", type=float, help="voxel down-sampling, in camera units")
     parser.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda if available)")
     args = parser.parse_intermixed_args(argv)
+    # Every argument is checked before the model is loaded or anything is computed.
+    if not 0 <= args.confidence_percentile < 100:
+        parser.error(
+            f"--confidence-percentile must be in [0, 100), got {args.confidence_percentile}"
+        )
+    if args.voxel_size is not None and not args.voxel_size > 0:
+        parser.error(f"--voxel-size must be > 0, got {args.voxel_size}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} exists and is not a folder")
 
-    from mvdepth.runs import load_model
+    from mvdepth.runs import load_model, model_file
 
     try:
+        weights = model_file(args.model)
+        model, cfg, step = load_model(weights, args.overrides)
+        width, warning = input_width(cfg, args.width)
         views = load_posed_views(args.cameras, args.images)
-    except (CameraFormatError, PredictInputError) as error:
+    except (CameraFormatError, PredictInputError, FileNotFoundError, ValueError) as error:
         raise SystemExit(f"mvdepth-predict: {error}") from None
+    if warning:
+        print(f"mvdepth-predict: warning: {warning}", file=sys.stderr)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    model, _, _ = load_model(args.model, args.overrides)
     model = model.to(device)
-    print(f"{len(views)} views from {args.images} with cameras {args.cameras}")
-    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
-        prediction = predict_depth(model, views, width=args.width, device=device)
+    print(f"{len(views)} views from {args.images} with cameras {args.cameras}, width {width}")
     try:
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
+            prediction = predict_depth(model, views, width=width, device=device)
         paths = write_prediction(
             prediction, args.out, confidence_percentile=args.confidence_percentile,
             voxel_size=args.voxel_size,
         )  # fmt: skip
-    except EmptyCloudError as error:
+    except (PredictInputError, EmptyCloudError) as error:
         raise SystemExit(f"mvdepth-predict: {error}") from None
+    record = prediction_record(
+        prediction, weights=weights, step=step, cfg=cfg, width=width, cameras=args.cameras,
+        images=args.images,
+    )  # fmt: skip
+    write_text_atomic(args.out / "prediction.json", json.dumps(record, indent=2) + "\n")
     print(f"depth maps: {args.out}/depth/ (.npy float32 in camera units, .png), confidence:")
     print(f"{args.out}/confidence/; point cloud: " + ", ".join(str(p) for p in paths.values()))
+    print(f"what was predicted with: {args.out}/prediction.json")
 
 
 if __name__ == "__main__":

@@ -5,11 +5,11 @@ Images plus known cameras (COLMAP, nerfstudio or mvdepth's JSON, see
 given cameras, its confidence, and a fused point cloud in the cameras' world frame.
 
 The model sees the scene as it was trained: all views resized to one shape of width ``width``
-(VGGT: 518) and a height that is a multiple of 14, each view's intrinsics rescaled exactly
-(:func:`mvdepth.geometry.resize_intrinsics`, so an aspect change of a few pixels is absorbed by
-``fx != fy``), and the cameras normalised (:func:`mvdepth.geometry.normalize_scene`). Its depth
-is scaled back to the input's units and resized to each image's own size bilinearly (z-depth
-does not change under image resizing).
+(by default the run's training width, :func:`input_width`) and a height that is a multiple of
+14, each view's intrinsics rescaled exactly (:func:`mvdepth.geometry.resize_intrinsics`, so an
+aspect change of a few pixels is absorbed by ``fx != fy``), and the cameras normalised
+(:func:`mvdepth.geometry.normalize_scene`). Its depth is scaled back to the input's units and
+resized to each image's own size bilinearly (z-depth does not change under image resizing).
 """
 
 from __future__ import annotations
@@ -33,13 +33,35 @@ from mvdepth.export.pointcloud import (
     filter_confidence,
     merge_clouds,
 )
-from mvdepth.geometry import normalize_scene
+from mvdepth.geometry import PATCH_SIZE, normalize_scene
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+WIDTH_TOLERANCE = 2.0
+"""How far (a factor either way) the input width may be from the training width before
+:func:`input_width` warns: a model predicts depth well only near the scale it learnt."""
 
 
 class PredictInputError(ValueError):
     """Images and cameras do not fit together."""
+
+
+def input_width(cfg, width: int | None = None) -> tuple[int, str | None]:
+    """``(width, warning)``: the model input width for a run's config ``cfg``, the training
+    width ``data.image_width`` unless ``width`` is given; the warning (else ``None``) says when
+    ``width`` is more than :data:`WIDTH_TOLERANCE` times off the training width. Raises
+    :class:`PredictInputError` for a width that is not a positive multiple of the patch size."""
+    trained = int(cfg.data.image_width)
+    if width is None:
+        return trained, None
+    if width < PATCH_SIZE or width % PATCH_SIZE:
+        raise PredictInputError(f"--width must be a positive multiple of {PATCH_SIZE}, got {width}")
+    ratio = max(width / trained, trained / width)
+    if ratio <= WIDTH_TOLERANCE:
+        return width, None
+    return width, (
+        f"--width {width} is {ratio:.1f}x off the width this model was trained at ({trained}, "
+        "data.image_width): its depth is likely to be off in scale and detail"
+    )
 
 
 @dataclass
@@ -110,7 +132,7 @@ class Prediction:
 
 @torch.no_grad()
 def predict_depth(
-    model: torch.nn.Module, views: list[PosedView], *, width: int = 518, device="cpu"
+    model: torch.nn.Module, views: list[PosedView], *, width: int, device="cpu"
 ) -> Prediction:
     """Run ``model`` on all ``views`` at once (see the module docstring)."""
     if len(views) < 1:
@@ -209,3 +231,26 @@ def write_prediction(
         intrinsics=torch.from_numpy(np.stack([v.intrinsics for v in views])),
         image_sizes=[v.image.shape[:2] for v in views], voxel_size=voxel_size,
     )  # fmt: skip
+
+
+def prediction_record(
+    prediction: Prediction,
+    *,
+    weights: Path,
+    step: int | None,
+    cfg,
+    width: int,
+    cameras: Path,
+    images: Path,
+) -> dict:
+    """What ``prediction.json`` says of a prediction: the weights file (and its step), the
+    model and PE, the input width and shape, the cameras file and images folder, and the views
+    in the order the model saw them."""
+    first = prediction.views[0].image.shape
+    return {
+        "weights": str(Path(weights).resolve()), "step": step, "run": str(cfg.name),
+        "pe": str(cfg.pe.name), "width": width,
+        "input_size": list(target_shape(first[0] / first[1], width)),
+        "cameras": str(Path(cameras).resolve()), "images": str(Path(images).resolve()),
+        "views": list(prediction.names),
+    }  # fmt: skip

@@ -1,6 +1,7 @@
 """Camera geometry: conventions (:mod:`.camera`) and scene normalisation (:mod:`.normalization`)."""
 
 from mvdepth.geometry.camera import (
+    PATCH_SIZE,
     ROTATION_TOLERANCE,
     camera_centers,
     crop_intrinsics,
@@ -27,6 +28,7 @@ from mvdepth.geometry.normalization import (
 )
 
 __all__ = [
+    "PATCH_SIZE",
     "ROTATION_TOLERANCE",
     "RULE_CAMERAS",
     "RULE_DEPTH",

@@ -10,13 +10,17 @@ Conventions used everywhere in the project:
 - Pixel ``(x, y)`` (column, row) has its centre at the image coordinate ``(u, v) = (x, y)``
   (OpenCV). An image of width ``W`` therefore spans ``u`` in ``[-0.5, W - 0.5]``.
 - ``depth`` is planar z-depth in the camera frame (not distance along the ray).
-- ``image_size`` and ``grid_size`` are always ``(height, width)``.
+- ``image_size`` and ``grid_size`` are always ``(height, width)``; the model's patch grid is
+  ``image_size // PATCH_SIZE``, so every image side it sees is a multiple of :data:`PATCH_SIZE`.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
+
+PATCH_SIZE = 14
+"""Pixels per patch side: DINOv2's, so the image sizes the data code makes fit the model."""
 
 ROTATION_TOLERANCE = 1e-4
 """Largest allowed entry of ``|R R^T - I|`` for a matrix to count as a rotation."""

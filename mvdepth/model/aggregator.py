@@ -7,7 +7,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from mvdepth.model.backbone import PATCH_SIZE, DinoBackbone
+from mvdepth.geometry.camera import PATCH_SIZE
+from mvdepth.model.backbone import DinoBackbone
 from mvdepth.model.layers import Block, run_block
 from mvdepth.pe import PEContext
 

@@ -24,7 +24,6 @@ from torch import Tensor, nn
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-PATCH_SIZE = 14
 TRAINABLE = ("none", "patch_embed", "all")
 
 DINOV2_MODELS = {
@@ -64,8 +63,9 @@ class DinoBackbone(nn.Module):
     Args:
         name: a key of :data:`DINOV2_MODELS` (e.g. ``vitl14_reg4``) or a timm model name.
         weights: path to a checkpoint (Meta's DINOv2 ``.pth`` or a timm ``.pth``/``.safetensors``),
-            ``"timm"`` for timm's pretrained weights (needs the network or the timm cache), or
-            ``"none"`` for a random backbone (warns).
+            ``"timm"`` for timm's pretrained weights (needs the network or the timm cache),
+            ``"none"`` for a random backbone (warns), or ``None``: random without a warning, for
+            a model whose weights are loaded from a trained run right after.
         img_size: the image size the position embedding is defined for (518 for DINOv2).
         overrides: architecture overrides passed to timm (``embed_dim``, ``depth``,
             ``num_heads``) to build small backbones for tests; only with ``weights="none"`` or a
@@ -77,7 +77,7 @@ class DinoBackbone(nn.Module):
     def __init__(
         self,
         name: str = "vitl14_reg4",
-        weights: str | Path = "none",
+        weights: str | Path | None = "none",
         img_size: int = 518,
         trainable: str = "none",
         **overrides,
@@ -110,7 +110,7 @@ class DinoBackbone(nn.Module):
             ) from error
         if weights not in ("timm", "none", None):
             self.load_weights(weights)
-        elif weights in ("none", None):
+        elif weights == "none":
             warnings.warn(
                 f"backbone {timm_name} is randomly initialised (weights='none'); pass a DINOv2 "
                 "checkpoint path or 'timm' for real features",

@@ -39,19 +39,19 @@ def build_model(cfg: Mapping) -> MVDepthModel:
     backbone_cfg = dict(model_cfg["backbone"])
     backbone = DinoBackbone(
         name=backbone_cfg.pop("name"),
-        weights=backbone_cfg.pop("weights", "none"),
-        img_size=backbone_cfg.pop("img_size", 518),
+        weights=backbone_cfg.pop("weights"),  # None: loaded from a run right after
+        img_size=backbone_cfg.pop("img_size"),
         **backbone_cfg,
     )
     agg_cfg = dict(model_cfg["aggregator"])
     head_cfg = dict(model_cfg["head"])
-    layers = tuple(head_cfg.get("intermediate_layer_idx", (4, 11, 17, 23)))
+    layers = tuple(head_cfg["intermediate_layer_idx"])
     aggregator = Aggregator(backbone, output_layers=layers, **agg_cfg)
     head = DPTHead(dim_in=2 * aggregator.camera_token.shape[-1], **head_cfg)
     model = MVDepthModel(
         aggregator, head, encoding=_plain(pe_cfg) if isinstance(pe_cfg, Mapping) else pe_cfg
     )
-    weights = model_cfg.get("weights")
+    weights = model_cfg["weights"]
     if weights:
         load_model_weights(model, weights)
     return model

@@ -270,21 +270,27 @@ def _parse_camera_term(term: str, text: str) -> CameraTerm:
     return CameraTerm("tadd", pieces[0], pieces[1])
 
 
-_UCPE = {"cameras": "ray", "rope_positions": "angles"}
-PRESETS: dict[str, dict[str, str]] = {
-    "none": {"qk": "none", "vo": "none"},
-    "rope": {"qk": "2D", "vo": "none"},  # VGGT: RoPE on q and k over all head dims
-    "plucker": {"qk": "2D", "vo": "none", "ray_map": "plucker"},  # rope + Plücker ray tokens
-    "gta": {"qk": "Rt+2D", "vo": "Rt+2D"},
-    "prope": {"qk": "KRt+2D", "vo": "KRt+2D"},
-    "dppe_tadd": {"qk": "KRt+2D", "vo": "tadd(KR,Kt)+2D"},  # PRoPE on q/k, as the authors' code
-    "dppe_dual": {"qk": "dual(KRt)+2D", "vo": "dual(KRt)+2D"},
-    # UCPE: PRoPE's streams on per-token ray frames; without intrinsics P is the frame itself.
-    "ucpe": {"qk": "Rt+2D", "vo": "Rt+2D", **_UCPE},
-    "ucpe_dual": {"qk": "dual(Rt)+2D", "vo": "dual(Rt)+2D", **_UCPE},
-    "ucpe_tadd": {"qk": "Rt+2D", "vo": "tadd(R,t)+2D", **_UCPE},
-}
-"""Named encodings: ``name -> {"qk": stream, "vo": stream, options...}``."""
+def _read_presets() -> dict[str, dict]:
+    """The named encodings, defined once: the files of ``mvdepth/configs/pe/`` (their comments
+    say what each is and where it comes from), all but the free ``ablation`` point."""
+    from omegaconf import OmegaConf
+
+    from mvdepth.config import CONFIG_DIR
+
+    presets = {}
+    for path in sorted((CONFIG_DIR / "pe").glob("*.yaml")):
+        if path.stem == "ablation":
+            continue
+        preset = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+        if preset.pop("name", None) != path.stem:
+            raise ValueError(f"{path}: its name must be {path.stem!r}")
+        presets[path.stem] = preset
+    return presets
+
+
+PRESETS: dict[str, dict] = _read_presets()
+"""Named encodings: ``name -> {"qk": stream, "vo": stream, options...}``, read from
+``mvdepth/configs/pe/<name>.yaml`` (``pe=<name>`` on any command line)."""
 
 ENCODINGS: tuple[str, ...] = tuple(PRESETS)
 

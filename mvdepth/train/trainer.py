@@ -26,9 +26,8 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
-from mvdepth.config import options_of
+from mvdepth.config import data_entries, options_of
 from mvdepth.data import DynamicBatchSampler, MixtureDataset, build_dataset, collate_views
-from mvdepth.eval.evaluate import build_val_sets, evaluate_dataset
 from mvdepth.geometry import validate_cameras
 from mvdepth.runs import (
     RunDir,
@@ -45,6 +44,7 @@ from mvdepth.train.loss import DepthLoss
 from mvdepth.train.plots import plot_curves
 from mvdepth.train.schedule import lr_multiplier
 from mvdepth.utils.io import append_jsonl, save_safetensors_atomic
+from mvdepth.validation import build_val_sets, evaluate_dataset
 
 logger = logging.getLogger(__name__)
 
@@ -58,12 +58,12 @@ def build_train_data(cfg: DictConfig, rank: int, world_size: int):
     data = cfg.data
     width = int(data.image_width)
     datasets, weights = [], []
-    for entry in data.train:
+    for entry in data_entries(cfg, "train"):
         options = options_of(entry)
         datasets.append(
             build_dataset(
                 entry.name,
-                entry.get("root"),
+                entry.root,
                 "train",
                 num_views=int(data.views[1]),
                 image_size=(width, width),
@@ -71,7 +71,7 @@ def build_train_data(cfg: DictConfig, rank: int, world_size: int):
                 **options,
             )  # fmt: skip
         )
-        weights.append(float(entry.get("weight", 1.0)))
+        weights.append(float(entry.weight))
     mixture = MixtureDataset(datasets, weights)
     sampler = DynamicBatchSampler(
         mixture, int(cfg.train.batches_per_epoch), max_images=int(data.max_images),
@@ -111,11 +111,11 @@ class Trainer:
         self.cfg = cfg
         train_cfg = cfg.train
         for key in ("steps", "accumulation", "log_every", "val_every", "save_every"):
-            if int(train_cfg.get(key, 1)) < 1:
-                raise ValueError(f"train.{key} must be >= 1, got {train_cfg.get(key)}")
+            if int(train_cfg[key]) < 1:
+                raise ValueError(f"train.{key} must be >= 1, got {train_cfg[key]}")
         if float(train_cfg.lr) <= 0:
             raise ValueError(f"train.lr must be positive, got {train_cfg.lr}")
-        precision = resolve_precision(train_cfg.get("precision", "auto"), torch.cuda.is_available())
+        precision = resolve_precision(train_cfg.precision, torch.cuda.is_available())
         self.accelerator = Accelerator(mixed_precision=precision, cpu=not torch.cuda.is_available())
         self.device = self.accelerator.device
         self.main = self.accelerator.is_main_process
@@ -138,7 +138,7 @@ class Trainer:
                 warmup_steps=int(train_cfg.warmup_steps),
                 lr=float(train_cfg.lr),
                 min_lr=float(train_cfg.min_lr),
-                decay_fraction=float(train_cfg.get("decay_fraction", 0.1)),
+                decay_fraction=float(train_cfg.decay_fraction),
             ),  # fmt: skip
         )
         self.loss_fn = DepthLoss(**OmegaConf.to_container(cfg.loss, resolve=True))
@@ -152,7 +152,7 @@ class Trainer:
         self.checked = False
         self.nonfinite = {"total": 0, "in_a_row": 0}
         self.depth_stats = torch.zeros(2, dtype=torch.float64)  # sum, count of train targets
-        self.resumed_from = self._maybe_resume(cfg.get("resume"))
+        self.resumed_from = self._maybe_resume(cfg.resume)
         self.data_epoch = self.sampler.epoch
         self.writer = None
         if self.main:
@@ -223,7 +223,7 @@ class Trainer:
 
     def batches(self) -> Iterator[dict]:
         """Micro-batches forever, epoch after epoch; ``self.consumed`` counts this epoch's."""
-        workers = int(self.cfg.data.get("num_workers", 0))
+        workers = int(self.cfg.data.num_workers)
         while True:
             self.data_epoch = self.sampler.epoch
             loader = DataLoader(
@@ -260,7 +260,7 @@ class Trainer:
 
     def train_step(self, batches: Iterator[dict]) -> dict | None:
         """One optimiser step over ``train.accumulation`` micro-batches; None when skipped."""
-        accumulation = int(self.cfg.train.get("accumulation", 1))
+        accumulation = int(self.cfg.train.accumulation)
         totals: dict[str, float] = {}
         images = 0
         skipped = None
@@ -323,7 +323,7 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self, mean_depth: float | None = None) -> dict[str, float]:
-        """Per validation set, the metrics of :mod:`mvdepth.eval.metrics` at the normalised
+        """Per validation set, the metrics of :mod:`mvdepth.metrics` at the normalised
         scale (``val/<set>/l1`` is the paper's curve) and ``mean_depth_l1``: the L1 of
         predicting the training targets' mean depth everywhere (a floor any model must beat;
         the mean of all targets trained on so far unless ``mean_depth`` is given)."""
@@ -346,7 +346,7 @@ class Trainer:
     def log(self, values: dict, step: int) -> None:
         if not self.main:
             return
-        if self.writer is None and self.cfg.train.get("tensorboard", True):
+        if self.writer is None and self.cfg.train.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
             self.writer = SummaryWriter(str(self.run_dir.tensorboard))
@@ -362,7 +362,7 @@ class Trainer:
         total = int(cfg.steps)
         batches = self.batches()
         summary: dict = {"resumed_from": str(self.resumed_from) if self.resumed_from else None}
-        if self.step == 0 and self.val_sets and cfg.get("validate_at_start", True):
+        if self.step == 0 and self.val_sets and cfg.validate_at_start:
             # The step-0 baseline needs a training-target mean: the first batch's, which is
             # then trained on as usual (put back in front of the stream).
             first = next(batches)
