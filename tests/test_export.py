@@ -279,3 +279,18 @@ def test_predict_reads_its_defaults_from_the_run(posed_scene, tiny_run, tmp_path
             predict_cli.main([str(tiny_run), *args, "--out", str(tmp_path / "c"), *bad])
         assert message in f"{stopped.value.code} {capsys.readouterr().err}"
         assert not (tmp_path / "c").exists()  # stopped before any output
+
+
+def test_predict_warns_outside_the_trained_aspects():
+    from mvdepth.config import compose
+    from mvdepth.export.predict import PosedView, aspect_warning
+
+    cfg = compose(["experiment=demo"])  # data.aspects [0.5, 1.0]
+
+    def views(height, width):
+        return [PosedView("a.png", np.zeros((height, width, 3), np.uint8), np.eye(4), np.eye(3))]
+
+    assert (
+        aspect_warning(cfg, views(84, 112)) is None and aspect_warning(cfg, views(56, 112)) is None
+    )
+    assert "aspect (height / width) 1.50 is outside" in aspect_warning(cfg, views(168, 112))

@@ -22,6 +22,7 @@ from mvdepth.export.cameras import CameraFormatError
 from mvdepth.export.pointcloud import EmptyCloudError
 from mvdepth.export.predict import (
     PredictInputError,
+    aspect_warning,
     input_width,
     load_posed_views,
     predict_depth,
@@ -72,8 +73,9 @@ def main(argv: list[str] | None = None) -> None:
         views = load_posed_views(args.cameras, args.images)
     except (CameraFormatError, PredictInputError, FileNotFoundError, ValueError) as error:
         raise SystemExit(f"mvdepth-predict: {error}") from None
-    if warning:
-        print(f"mvdepth-predict: warning: {warning}", file=sys.stderr)
+    for message in (warning, aspect_warning(cfg, views)):
+        if message:
+            print(f"mvdepth-predict: warning: {message}", file=sys.stderr)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     model = model.to(device)
     print(f"{len(views)} views from {args.images} with cameras {args.cameras}, width {width}")

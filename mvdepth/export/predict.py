@@ -64,6 +64,19 @@ def input_width(cfg, width: int | None = None) -> tuple[int, str | None]:
     )
 
 
+def aspect_warning(cfg, views: list[PosedView]) -> str | None:
+    """A warning when the views' aspect (height / width, the first view's: all are resized to
+    its shape) is outside the range the run trained on (``data.aspects``), else ``None``."""
+    height, width = views[0].image.shape[:2]
+    low, high = (float(a) for a in cfg.data.aspects)
+    if low - 1e-6 <= height / width <= high + 1e-6:
+        return None
+    return (
+        f"the images' aspect (height / width) {height / width:.2f} is outside the range this "
+        f"model was trained on ({low:g}-{high:g}, data.aspects)"
+    )
+
+
 @dataclass
 class PosedView:
     """An image ``(H, W, 3)`` uint8 RGB with its camera (see :class:`PosedImage`)."""
