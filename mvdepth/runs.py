@@ -42,12 +42,14 @@ RESUMABLE_KEYS = (
     "train.validate_at_start",
     "train.save_every",
     "train.keep",
+    "train.keep_every",
     "train.tensorboard",
     "train.max_nonfinite",
     "data.num_workers",
 )
 """Config keys that may change when a run resumes: where it lives, how far it goes (steps, to
-extend a run), how often it logs, validates and saves, and the data workers. Any other
+extend a run), how often it logs, validates and saves, which checkpoints it keeps, and the data
+workers. Any other
 difference trains something else and is refused (:func:`check_resume`)."""
 
 
@@ -114,18 +116,31 @@ class RunDir:
 # --- checkpoints --------------------------------------------------------------------------------
 
 
-def save_checkpoint(state: dict, folder: str | Path, step: int, keep: int = 3) -> Path:
+def save_checkpoint(
+    state: dict, folder: str | Path, step: int, keep: int = 3, keep_every: int | None = None
+) -> Path:
     """Write ``state`` as ``folder/checkpoint-<step>.pt`` atomically (a kill during the save
     leaves the previous checkpoints intact, never a truncated one under a checkpoint name);
-    keep the newest ``keep``."""
+    keep the newest ``keep`` and, with ``keep_every``, every checkpoint whose step is a multiple
+    of it (the ones evaluated on the full validation sets)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"checkpoint-{step:08d}.pt"
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
     for old in list_checkpoints(folder)[:-keep] if keep > 0 else []:
+        if keep_every and checkpoint_step(old) % keep_every == 0:
+            continue
         old.unlink(missing_ok=True)
     return path
+
+
+def checkpoint_step(path: str | Path) -> int:
+    """The step in a ``checkpoint-<step>.pt`` name."""
+    match = _CHECKPOINT.search(Path(path).name)
+    if match is None:
+        raise ValueError(f"{path} is not named checkpoint-<step>.pt")
+    return int(match.group(1))
 
 
 def list_checkpoints(folder: str | Path) -> list[Path]:

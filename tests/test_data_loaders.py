@@ -288,6 +288,23 @@ def test_split_files_fix_scenes_and_frames(tmp_path):
     assert item["frames"] == again["frames"]
 
 
+def test_a_val_split_without_its_file_is_refused_not_guessed(tmp_path):
+    """No silent fallback to the first (training) scenes: without datasets/<name>/val.json a
+    dataset whose data defines no val scenes refuses, naming the command that writes the file;
+    train then holds nothing out. CO3D with a set list has its own val scenes."""
+    megasynth(tmp_path)
+    empty = tmp_path / "no_splits"
+    with pytest.raises(
+        FileNotFoundError, match=r"no val split file .*tools/make_splits.py --dataset megasynth"
+    ):
+        make("megasynth", tmp_path / "mega", tmp_path, "val", splits_dir=empty)
+    train = make("megasynth", tmp_path / "mega", tmp_path, "train", splits_dir=empty)
+    assert len(train.index) == 2
+    fx.write_co3d(tmp_path / "co3d", sequences={"110_13051_23361": 5, "112_7_9": 5})
+    with pytest.raises(FileNotFoundError, match="co3d: no val split file"):
+        make("co3d", tmp_path / "co3d", tmp_path, "val", splits_dir=empty)
+
+
 def test_augmentation_keeps_geometry_and_shared_jitter(tmp_path):
     from mvdepth.data.transforms import ColorJitter
 

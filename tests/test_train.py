@@ -6,6 +6,7 @@ import math
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -421,3 +422,45 @@ def test_bad_training_settings_fail_at_start(tmp_path):
         Trainer(config(tmp_path, "train.steps=0"))
     with pytest.raises(ValueError, match="train.lr must be positive"):
         Trainer(config(tmp_path, "train.lr=0"))
+
+
+def quiet(function, *args):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return function(*args)
+
+
+def test_paper_presets_need_backbone_weights_and_validate_densely(tmp_path):
+    """experiment=paper_depth refuses a random DINOv2 unless asked for one, validates every 1k
+    steps on a fixed subset and keeps every 10k checkpoint for the full evaluation."""
+    from mvdepth.config import compose
+    from mvdepth.model import build_model
+
+    cfg = compose(["experiment=paper_depth", "model=tiny"])  # the tiny layout: cheap to build
+    cfg.model.backbone.weights = "required"  # as paper_depth sets it for its own model
+    with pytest.raises(ValueError, match=r"model.backbone.weights is required.*=none"):
+        build_model(cfg)
+    paper = compose(["experiment=paper_depth"])
+    assert (paper.train.val_every, paper.train.val_items, paper.train.keep_every) == (
+        1000,
+        500,
+        10000,
+    )
+    assert paper.model.backbone.weights == "required"
+    smoke = compose(["experiment=paper_depth", "model.backbone.weights=none"])
+    assert smoke.model.backbone.weights == "none"
+    # Whole-model weights (VGGT-1B converted) hold the backbone too: no separate file needed.
+    whole = tmp_path / "whole.safetensors"
+    from mvdepth.utils.io import save_safetensors_atomic
+
+    save_safetensors_atomic(quiet(build_model, compose(["model=tiny"])).state_dict(), whole)
+    cfg.model.weights = str(whole)
+    assert quiet(build_model, cfg) is not None
+
+
+def test_checkpoints_at_multiples_of_keep_every_stay(tmp_path):
+    from mvdepth.runs import checkpoint_step, list_checkpoints, save_checkpoint
+
+    for step in range(2, 31, 2):
+        save_checkpoint({"step": step}, tmp_path, step, keep=2, keep_every=10)
+    assert [checkpoint_step(p) for p in list_checkpoints(tmp_path)] == [10, 20, 28, 30]

@@ -26,9 +26,11 @@ train:
   batches_per_epoch: 100000  # length of one epoch of the data stream (all processes)
   log_every: 10
   val_every: 500
+  val_items: null  # validation during training on at most this many samples per set (null: all)
   validate_at_start: true
   save_every: 500
   keep: 3
+  keep_every: null  # also keep every checkpoint whose step is a multiple of this
   max_nonfinite: 20  # steps in a row with a non-finite loss/gradient before the run stops
   tensorboard: true
 

@@ -204,6 +204,8 @@ class ARKitScenesDataset(MultiViewDataset):
     def in_split(self, entry: SceneEntry) -> bool:
         return self.split == "all" or entry.info["fold"] == FOLDS[self.split]
 
+    native_splits = True  # the official folds / validation list
+
     def read_frame(self, entry: SceneEntry, i: int) -> Frame:
         folder = self.capture_dir(entry.info["fold"], entry.scene)
         image = read_rgb(folder / self.image_asset / f"{entry.frames[i]}.png")

@@ -179,8 +179,15 @@ class MultiViewDataset(Dataset):
         raise NotImplementedError
 
     def in_split(self, entry: SceneEntry) -> bool:
-        """Whether an indexed scene belongs to ``self.split`` without a split file."""
+        """Whether an indexed scene belongs to ``self.split`` without a split file (only asked
+        when :attr:`native_splits`)."""
         return True
+
+    @property
+    def native_splits(self) -> bool:
+        """Whether the data itself says which scenes are train and val (ARKitScenes' folds,
+        WildRGB-D's lists, CO3D's set lists): without it, a ``val`` split needs its split file."""
+        return False
 
     def read_frame(self, entry: SceneEntry, i: int) -> Frame:
         """Decode frame ``i`` of a scene; raise :class:`BadSample` naming the file on failure."""
@@ -212,6 +219,15 @@ class MultiViewDataset(Dataset):
             selected = index.subset(positions)
             self.fixed_frames = frames
             return selected
+        if self.split != "train" and not self.native_splits:
+            # Never a silent fallback: without the file "val" would be the first scenes of the
+            # sorted index, i.e. training scenes.
+            raise FileNotFoundError(
+                f"{self.name}: no {self.split} split file {default} and the data defines no "
+                f"{self.split} scenes; write it with `python tools/make_splits.py --dataset "
+                f"{self.name} --root {self.root}` (the paper's 2,000 random scenes, seeded) or "
+                "pass split_file="
+            )
         held_out: set[str] = set()
         val_file = self.splits_dir / self.name / "val.json"
         if self.split == "train" and val_file.exists():

@@ -161,6 +161,10 @@ class CO3DDataset(MultiViewDataset):
     def in_split(self, entry: SceneEntry) -> bool:
         return self.set_list is None or self.split in entry.info["set_lists"]
 
+    @property
+    def native_splits(self) -> bool:
+        return self.set_list is not None  # CO3D's own set lists, when one is chosen
+
     def frame_paths(self, entry: SceneEntry, i: int) -> tuple[Path, Path, Path]:
         """Image, depth and depth-mask paths of frame ``i`` (CO3D's fixed naming)."""
         folder, stem = self.root / entry.scene, entry.frames[i]

@@ -96,6 +96,8 @@ class WildRGBDDataset(MultiViewDataset):
     def in_split(self, entry: SceneEntry) -> bool:
         return entry.info["val"] == (self.split == "val")
 
+    native_splits = True  # the official folds / validation list
+
     def read_frame(self, entry: SceneEntry, i: int) -> Frame:
         folder = self.root / entry.scene.split("/")[0] / "scenes" / entry.scene.split("/")[1]
         stem = entry.frames[i]

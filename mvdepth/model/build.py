@@ -37,6 +37,15 @@ def build_model(cfg: Mapping) -> MVDepthModel:
     cfg = _plain(cfg)
     model_cfg, pe_cfg = _plain(cfg["model"]), cfg["pe"]
     backbone_cfg = dict(model_cfg["backbone"])
+    if backbone_cfg["weights"] == REQUIRED:
+        if not model_cfg["weights"]:
+            raise ValueError(
+                "model.backbone.weights is required by this experiment (its DINOv2 is "
+                "pretrained): give a DINOv2 checkpoint (e.g. dinov2_vitl14_reg4_pretrain.pth), "
+                "'timm', or model.weights (a whole model, e.g. converted VGGT-1B); "
+                "model.backbone.weights=none trains on a random backbone (smoke tests only)"
+            )
+        backbone_cfg["weights"] = None  # model.weights below holds the backbone too
     backbone = DinoBackbone(
         name=backbone_cfg.pop("name"),
         weights=backbone_cfg.pop("weights"),  # None: loaded from a run right after
@@ -55,6 +64,11 @@ def build_model(cfg: Mapping) -> MVDepthModel:
     if weights:
         load_model_weights(model, weights)
     return model
+
+
+REQUIRED = "required"
+"""``model.backbone.weights: required``: a preset that trains on a pretrained DINOv2 (the paper's)
+names no default file, and the model refuses to build until one is given."""
 
 
 def load_model_weights(model: MVDepthModel, path: str | Path) -> None:

@@ -147,7 +147,7 @@ class Trainer:
         self.mixture, self.sampler = build_train_data(
             cfg, self.accelerator.process_index, self.accelerator.num_processes
         )
-        self.val_sets = build_val_sets(cfg)
+        self.val_sets = build_val_sets(cfg, cfg.train.val_items)
         self.step = 0
         self.checked = False
         self.nonfinite = {"total": 0, "in_a_row": 0}
@@ -213,8 +213,9 @@ class Trainer:
         self.accelerator.wait_for_everyone()
         path = None
         if self.main:
+            train = self.cfg.train
             path = save_checkpoint(
-                self.state_dict(), self.checkpoints, self.step, int(self.cfg.train.keep)
+                self.state_dict(), self.checkpoints, self.step, int(train.keep), train.keep_every
             )
         self.accelerator.wait_for_everyone()
         return path
