@@ -224,6 +224,29 @@ def config_differences(
     return out
 
 
+STORED_CONFIG_UPGRADES = {
+    "data.centres": "others",
+    "train.val_items": None,
+    "train.keep_every": None,
+    "model.aggregator.frame_encoding": None,
+}
+"""Keys added to the configs after runs were stored, with what those runs did: a stored config
+lacking one means that value (:func:`stored_config`)."""
+
+
+def stored_config(raw: Mapping | DictConfig) -> DictConfig:
+    """A run's stored config (``config.yaml`` or a checkpoint's ``config``) with the keys of
+    :data:`STORED_CONFIG_UPGRADES` it predates filled in, so old runs resume and load."""
+    cfg = OmegaConf.create(raw if isinstance(raw, DictConfig) else dict(raw))
+    for key, value in STORED_CONFIG_UPGRADES.items():
+        if OmegaConf.select(cfg, key, default=_ABSENT) is _ABSENT:
+            OmegaConf.update(cfg, key, value, force_add=True)
+    return cfg
+
+
+_ABSENT = object()
+
+
 def check_resume(
     stored: Mapping | DictConfig, requested: Mapping | DictConfig, source: str | Path
 ) -> None:
@@ -233,7 +256,7 @@ def check_resume(
         ResumeMismatchError: naming every differing key with both values; only
             :data:`RESUMABLE_KEYS` may change.
     """
-    differences = config_differences(stored, requested, RESUMABLE_KEYS)
+    differences = config_differences(stored_config(stored), requested, RESUMABLE_KEYS)
     if differences:
         listed = "; ".join(f"{key}: {old!r} -> {new!r}" for key, old, new in differences)
         raise ResumeMismatchError(
@@ -317,12 +340,12 @@ def load_model(path: str | Path, overrides: Sequence[str] = ()):
         state = torch.load(path, map_location="cpu", weights_only=False)
         if not isinstance(state, dict) or "model" not in state or "config" not in state:
             raise ValueError(f"{path} is not an mvdepth training checkpoint")
-        cfg, step = OmegaConf.create(state["config"]), state["step"]
+        cfg, step = stored_config(state["config"]), state["step"]
     else:
         config = RunDir.of(path).config
         if not config.is_file():
             raise FileNotFoundError(f"{path}: the run's config.yaml is not beside it ({config})")
-        cfg, step = OmegaConf.load(config), None
+        cfg, step = stored_config(OmegaConf.load(config)), None
     cfg = compose(overrides, base=cfg)
     build = cfg.copy()
     if path.suffix != ".pt":

@@ -36,7 +36,7 @@ def build_val_sets(cfg: DictConfig, items: int | None = None) -> dict[str, tuple
         # change the procedural scenes and sampled frames, and the 3-seed comparison with them).
         dataset = build_dataset(
             entry.name, entry.root, "val", num_views=int(entry.num_views),
-            image_size=size, seed=int(entry.seed), **options,
+            image_size=size, seed=int(entry.seed), centres=cfg.data.centres, **options,
         )  # fmt: skip
         count = len(dataset)
         for limit in (entry["items"], items):

@@ -176,6 +176,9 @@ def test_wildrgbd_splits(tmp_path):
     assert train.index.scenes == ["cup/scene_000"]
     val = make("wildrgbd", tmp_path / "wild", tmp_path, "val", min_frames=2)
     assert val.index.scenes == ["cup/scene_001"]
+    every = make("wildrgbd", tmp_path / "wild", tmp_path, "train", min_frames=2,
+                 train_on_val_lists=True)  # fmt: skip
+    assert every.index.scenes == ["cup/scene_000", "cup/scene_001"]
 
 
 def test_megasynth_sky_sentinel_and_prefixes(tmp_path):

@@ -224,3 +224,20 @@ def test_synthetic_endless_stream():
     assert far["images"].shape == (2, 3, 28, 42)
     with pytest.raises(IndexError):
         endless[2**62]
+
+
+def test_the_normalisation_reading_reaches_the_data():
+    """data.centres=all: the mean over all S centres (frame 0's zero included), so with 4 views
+    every normalised length is 4/3 of the default reading's; the config key reaches the sets."""
+    from mvdepth.config import compose
+    from mvdepth.data.synthetic import SyntheticDataset
+    from mvdepth.validation import build_val_sets
+
+    def item(centres):
+        return SyntheticDataset(4, (28, 28), trajectory="orbit", length=1, centres=centres)[0]
+
+    others, every = item("others"), item("all")
+    torch.testing.assert_close(every["depths"], others["depths"] * 4 / 3)
+    assert every["scale"] == pytest.approx(others["scale"] * 3 / 4)
+    ((dataset, _),) = build_val_sets(compose(["data.centres=all"]), items=1).values()
+    assert dataset.centres == "all"

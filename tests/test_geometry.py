@@ -140,6 +140,15 @@ def test_normalize_scene_known_values():
     torch.testing.assert_close(result.depth, depth / 3)
     # Relative rotations are kept.
     torch.testing.assert_close(result.extrinsics[1, :3, :3], rotations[1] @ r0.T)
+    # The other reading of "mean distance of all camera centres": all 3, frame 0's 0 included,
+    # (0 + 2 + 4) / 3 = 2.
+    every = normalize_scene(extrinsics, depth, centres="all")
+    torch.testing.assert_close(every.scale, torch.tensor(1 / 2).double())
+    torch.testing.assert_close(
+        camera_centers(every.extrinsics).norm(dim=-1).mean(), torch.tensor(1.0).double()
+    )
+    with pytest.raises(ValueError, match="centres"):
+        normalize_scene(extrinsics, depth, centres="mean")
 
 
 def test_normalize_scene_is_invariant_to_world_similarity():

@@ -209,6 +209,25 @@ def test_pe_blocks_selects_where_the_encoding_applies():
     assert (frame_only["depth"] - nowhere).abs().max() > 1e-4
 
 
+def test_frame_blocks_may_keep_vggts_full_head_rope():
+    """model.aggregator.frame_encoding=rope: the frame blocks compute exactly what rope's do
+    (full-head RoPE), the global blocks keep the camera encoding."""
+    images, extrinsics, intrinsics = inputs(1, 3, (28, 42))
+    option = "model.aggregator.frame_encoding=rope"
+    with torch.no_grad():
+        frames_rope = tiny("prope", option, "model.aggregator.pe_blocks=[frame]")(
+            images, extrinsics, intrinsics
+        )["depth"]
+        rope = tiny("rope", "model.aggregator.pe_blocks=[frame]")(images)["depth"]
+        mixed = tiny("prope", option)(images, extrinsics, intrinsics)["depth"]
+        prope = tiny("prope")(images, extrinsics, intrinsics)["depth"]
+        global_only = tiny("prope", "model.aggregator.pe_blocks=[global]")(
+            images, extrinsics, intrinsics
+        )["depth"]
+    torch.testing.assert_close(frames_rope, rope)
+    assert (mixed - prope).abs().max() > 1e-4 and (mixed - global_only).abs().max() > 1e-4
+
+
 def test_vggt_1b_parameter_counts():
     with warnings.catch_warnings(), torch.device("meta"):
         warnings.simplefilter("ignore")

@@ -33,6 +33,9 @@ def test_presets_expand_to_their_grids(tmp_path):
     assert "pe.qk=P+2D" in qk_vo[-1].overrides and "pe.vo=P+2D" in qk_vo[-1].overrides
     vo_camera = Study.load("ablation_vo_camera").runs(tmp_path)
     assert len(vo_camera) == 9 * 3 and "pe.vo=none" in vo_camera[8].overrides
+    frame_rope = Study.load("ablation_frame_rope").runs(tmp_path)
+    assert len(frame_rope) == 2 * 3 * 3
+    assert "model.aggregator.frame_encoding=rope" in frame_rope[-1].overrides
     assert Study.load("paper_depth").launch[:2] == ["accelerate", "launch"]
     ray_space = Study.load("ray_space").runs(tmp_path)
     assert len(ray_space) == 8 * 3 and "pe=ucpe_tadd" in ray_space[-1].overrides

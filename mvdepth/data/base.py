@@ -93,6 +93,8 @@ class MultiViewDataset(Dataset):
         cache_dir: where the scene index is cached (default :func:`default_cache_dir`).
         index: a ready :class:`SceneIndex` (skips the cache).
         progress: progress bar when the index is built.
+        centres: the normalisation's reading of "mean distance of all camera centres"
+            (:data:`mvdepth.geometry.CENTRE_READINGS`; ``data.centres`` in the configs).
     """
 
     name: ClassVar[str] = ""
@@ -119,6 +121,7 @@ class MultiViewDataset(Dataset):
         cache_dir: str | Path | None = None,
         index: SceneIndex | None = None,
         progress: bool = True,
+        centres: str = "others",
     ):
         if root is None or not Path(root).is_dir():
             raise FileNotFoundError(f"{self.name} root {root!r} is not a directory")
@@ -134,6 +137,7 @@ class MultiViewDataset(Dataset):
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.seed = seed
         self.sampling = sampling
+        self.centres = centres
         self.augment = split == "train" if augment is None else augment
         self.crop_scale = crop_scale
         self.jitter = ColorJitter() if color_jitter is None else color_jitter
@@ -327,7 +331,7 @@ class MultiViewDataset(Dataset):
         valid = depth > 0
         intrinsics = torch.from_numpy(np.stack([v.intrinsics for v in views]))
         extrinsics = torch.from_numpy(np.stack(extrinsics))
-        normalized = normalize_scene(extrinsics, depth, valid, intrinsics)
+        normalized = normalize_scene(extrinsics, depth, valid, intrinsics, centres=self.centres)
         return {
             "images": images.contiguous(),
             "depths": normalized.depth.float(),

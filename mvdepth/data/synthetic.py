@@ -291,6 +291,7 @@ class SyntheticDataset(Dataset):
         fov_degrees: tuple[float, float] = (45.0, 75.0),
         raycast_threads: int | None = None,
         baseline: tuple[float, float] = DEFAULT_BASELINE,
+        centres: str = "others",
     ):
         modes = TRAJECTORIES if trajectory == "mixed" else trajectory
         modes = (modes,) if isinstance(modes, str) else tuple(modes)
@@ -311,6 +312,7 @@ class SyntheticDataset(Dataset):
         self.fov_degrees = tuple(fov_degrees)
         self.raycast_threads = raycast_threads
         self.baseline = baseline_range(baseline)
+        self.centres = centres
 
     def __len__(self) -> int:
         return self.length
@@ -350,6 +352,7 @@ class SyntheticDataset(Dataset):
             torch.from_numpy(extrinsics),
             depth,
             intrinsics=torch.from_numpy(intrinsics).expand(num_views, 3, 3),
+            centres=self.centres,
         )
         return {
             "images": torch.from_numpy(images),

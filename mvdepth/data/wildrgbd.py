@@ -6,7 +6,8 @@ extension; ``K`` flattened column-major, Record3D's convention) and ``cam_poses.
 frame id and a row-major 4x4 camera-to-world, OpenCV axes). Units are metres.
 
 Splits: the category's ``nvs_list.json`` / ``camera_eval_list.json`` ``val`` entries form
-``val``; every other scene is ``train`` (the paper trains on WildRGB-D only).
+``val``; every other scene is ``train``. The paper trains on WildRGB-D only and does not say
+whether those lists' scenes were left out: ``train_on_val_lists=True`` trains on every scene.
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ class WildRGBDDataset(MultiViewDataset):
         max_depth: depths beyond this (metres) are invalid (the official point-cloud script
             truncates at 5 m).
         object_only: keep depth only inside ``masks/`` (the object).
+        train_on_val_lists: ``train`` includes the scenes of the validation lists too (all
+            scenes; the paper validates on CO3D, MegaSynth and ARKitScenes, not WildRGB-D).
         **common: see :class:`MultiViewDataset`.
     """
 
@@ -42,6 +45,7 @@ class WildRGBDDataset(MultiViewDataset):
         min_frames: int = 24,
         max_depth: float | None = None,
         object_only: bool = False,
+        train_on_val_lists: bool = False,
         **common,
     ):
         if split == "test":
@@ -49,6 +53,7 @@ class WildRGBDDataset(MultiViewDataset):
         self.min_frames = min_frames
         self.max_depth = max_depth
         self.object_only = object_only
+        self.train_on_val_lists = train_on_val_lists
         super().__init__(root, split, **common)
 
     def index_options(self) -> dict:
@@ -94,6 +99,8 @@ class WildRGBDDataset(MultiViewDataset):
         )
 
     def in_split(self, entry: SceneEntry) -> bool:
+        if self.split == "train" and self.train_on_val_lists:
+            return True
         return entry.info["val"] == (self.split == "val")
 
     native_splits = True  # the official folds / validation list

@@ -81,7 +81,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{len(views)} views from {args.images} with cameras {args.cameras}, width {width}")
     try:
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
-            prediction = predict_depth(model, views, width=width, device=device)
+            prediction = predict_depth(
+                model, views, width=width, centres=cfg.data.centres, device=device
+            )
         paths = write_prediction(
             prediction, args.out, confidence_percentile=args.confidence_percentile,
             voxel_size=args.voxel_size,

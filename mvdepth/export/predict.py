@@ -145,9 +145,15 @@ class Prediction:
 
 @torch.no_grad()
 def predict_depth(
-    model: torch.nn.Module, views: list[PosedView], *, width: int, device="cpu"
+    model: torch.nn.Module,
+    views: list[PosedView],
+    *,
+    width: int,
+    centres: str = "others",
+    device="cpu",
 ) -> Prediction:
-    """Run ``model`` on all ``views`` at once (see the module docstring)."""
+    """Run ``model`` on all ``views`` at once (see the module docstring); ``centres``: the
+    normalisation the model was trained with (its run's ``data.centres``)."""
     if len(views) < 1:
         raise PredictInputError("predict_depth needs at least one view")
     first = views[0].image.shape
@@ -161,7 +167,7 @@ def predict_depth(
     intrinsics = torch.from_numpy(np.stack([r.intrinsics for r in resized]))
     extrinsics = torch.from_numpy(np.stack([v.extrinsics for v in views]))
     try:
-        normalized = normalize_scene(extrinsics)
+        normalized = normalize_scene(extrinsics, centres=centres)
     except ValueError as error:
         raise PredictInputError(
             "the camera centres coincide (a pure rotation or a single view): the scene scale "

@@ -19,6 +19,7 @@ from mvdepth.geometry.camera import (
     validate_cameras,
 )
 from mvdepth.geometry.normalization import (
+    CENTRE_READINGS,
     RULE_CAMERAS,
     RULE_DEPTH,
     NormalizedScene,
@@ -28,6 +29,7 @@ from mvdepth.geometry.normalization import (
 )
 
 __all__ = [
+    "CENTRE_READINGS",
     "PATCH_SIZE",
     "ROTATION_TOLERANCE",
     "RULE_CAMERAS",

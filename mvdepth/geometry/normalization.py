@@ -1,11 +1,14 @@
 """Scene normalisation of the paper's depth experiment (appendix "Modified Depth Loss").
 
 The reference camera (frame 0) becomes the identity and the scene is scaled so that the mean
-distance of the other camera centres to frame 0's centre is 1; depths are scaled by the same
-factor. This gives the model a scale it can know from its inputs alone (unlike VGGT's mean-depth
-normalisation, which needs the valid-pixel mask). When all centres coincide (a pure rotation, or a
-single frame) the scale falls back to the mean distance of the valid depth points to frame 0's
-centre.
+distance of the camera centres to frame 0's centre is 1; depths are scaled by the same factor.
+The paper says "the mean distance of all camera centers"; which centres the mean runs over is
+a reading (:data:`CENTRE_READINGS`): ``others`` (the default) averages the S-1 other centres,
+``all`` averages all S, frame 0's zero distance included (normalised lengths S/(S-1) times
+those of ``others``). This gives the model a scale it can know from its inputs alone (unlike
+VGGT's mean-depth normalisation, which needs the valid-pixel mask). When all centres coincide
+(a pure rotation, or a single frame) the scale falls back to the mean distance of the valid
+depth points to frame 0's centre.
 """
 
 from __future__ import annotations
@@ -19,6 +22,8 @@ from mvdepth.geometry.camera import camera_centers, invert_extrinsics
 
 RULE_CAMERAS = "camera_centers"
 RULE_DEPTH = "depth_points"
+CENTRE_READINGS = ("others", "all")
+"""Which centres the normalising mean distance runs over (see the module docstring)."""
 
 
 @dataclass
@@ -45,9 +50,10 @@ def normalize_scene(
     valid: Tensor | None = None,
     intrinsics: Tensor | None = None,
     *,
+    centres: str = "others",
     min_distance: float = 1e-6,
 ) -> NormalizedScene:
-    """Make frame 0 the identity and scale the mean distance of the other centres to 1.
+    """Make frame 0 the identity and scale the mean distance of the centres to frame 0's to 1.
 
     Args:
         extrinsics: ``(S, 4, 4)`` or ``(B, S, 4, 4)`` world-to-camera.
@@ -55,11 +61,14 @@ def normalize_scene(
             fallback rule.
         valid: optional ``(..., S, H, W)`` bool mask of depth pixels to trust (default: depth > 0).
         intrinsics: ``(..., S, 3, 3)`` pixels; needed only for the fallback rule.
+        centres: ``others`` (the S-1 other centres) or ``all`` (all S, frame 0 included).
         min_distance: centres closer than this (in input units) count as coinciding.
 
     Raises:
         ValueError: if all centres coincide and there is no valid depth to fall back on.
     """
+    if centres not in CENTRE_READINGS:
+        raise ValueError(f"centres must be one of {CENTRE_READINGS}, got {centres!r}")
     unbatched = extrinsics.ndim == 3
     if unbatched:
         extrinsics = extrinsics.unsqueeze(0)
@@ -74,7 +83,8 @@ def normalize_scene(
     # New world frame = camera 0: x_world_old = inv(E_0) x_new, so E_s' = E_s inv(E_0).
     relative = extrinsics @ invert_extrinsics(extrinsics[:, :1])
     centers = camera_centers(relative)  # frame 0's centre is now the origin
-    distance = centers[:, 1:].norm(dim=-1).mean(dim=-1) if extrinsics.shape[1] > 1 else None
+    counted = centers[:, 1:] if centres == "others" else centers
+    distance = counted.norm(dim=-1).mean(dim=-1) if extrinsics.shape[1] > 1 else None
 
     scale = torch.empty(extrinsics.shape[0], dtype=extrinsics.dtype, device=extrinsics.device)
     rules = []

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -10,9 +10,10 @@ from torch import Tensor, nn
 from mvdepth.geometry.camera import PATCH_SIZE
 from mvdepth.model.backbone import DinoBackbone
 from mvdepth.model.layers import Block, run_block
-from mvdepth.pe import PEContext
+from mvdepth.pe import EncodingSpec, PEContext, resolve_encoding
 
 ATTENTION_KINDS = ("frame", "global")
+NO_ENCODING = resolve_encoding("none")
 
 
 class Aggregator(nn.Module):
@@ -30,6 +31,10 @@ class Aggregator(nn.Module):
         aa_order: order of the attention kinds inside one step, e.g. ``("frame", "global")``.
         aa_block_size: consecutive blocks of one kind per step.
         pe_blocks: the attention kinds that use the configured PE; the others use none.
+        frame_encoding: another encoding for the frame blocks (``None``: the configured one).
+            With a camera preset the frame blocks get RoPE on its 2D half of each head only
+            (the per-frame camera part cancels within a frame); ``"rope"`` gives them VGGT's
+            full-head RoPE instead, the camera encoding then acting in the global blocks only.
         output_layers: aggregator outputs to keep (indices into the ``depth`` outputs); others
             are dropped as soon as they are made.
         gradient_checkpointing: recompute each block in the backward pass (training).
@@ -49,6 +54,7 @@ class Aggregator(nn.Module):
         aa_order: Sequence[str] = ATTENTION_KINDS,
         aa_block_size: int = 1,
         pe_blocks: Sequence[str] = ATTENTION_KINDS,
+        frame_encoding: str | Mapping | None = None,
         output_layers: Sequence[int] = (4, 11, 17, 23),
         gradient_checkpointing: bool = False,
         compile: bool = False,
@@ -73,6 +79,9 @@ class Aggregator(nn.Module):
         self.aa_order = tuple(aa_order)
         self.aa_block_size = aa_block_size
         self.pe_blocks = frozenset(pe_blocks)
+        self.frame_encoding = None if frame_encoding is None else resolve_encoding(frame_encoding)
+        if self.frame_encoding is not None:
+            self.frame_encoding.check_head_dim(embed_dim // num_heads)
         self.output_layers = tuple(sorted(set(output_layers)))
         self.gradient_checkpointing = gradient_checkpointing
         self.patch_start_idx = 1 + num_register_tokens
@@ -95,6 +104,14 @@ class Aggregator(nn.Module):
         for block in (*self.frame_blocks, *self.global_blocks):
             block.compile(**options)
 
+    def encoding_of(self, kind: str, encoding: EncodingSpec) -> EncodingSpec:
+        """The encoding the blocks of ``kind`` use when the model's is ``encoding``."""
+        if kind not in self.pe_blocks:
+            return NO_ENCODING
+        if kind == "frame" and self.frame_encoding is not None:
+            return self.frame_encoding
+        return encoding
+
     @property
     def head_dim(self) -> int:
         return self.camera_token.shape[-1] // self.num_heads
@@ -109,16 +126,15 @@ class Aggregator(nn.Module):
     def forward(
         self,
         images: Tensor,
-        pe: PEContext,
-        plain: PEContext,
+        contexts: Mapping[str, PEContext],
         patch_offsets: Tensor | None = None,
     ) -> dict[int, Tensor]:
         """Run the blocks.
 
         Args:
             images: ``(B, S, 3, H, W)`` in ``[0, 1]``, H and W multiples of 14.
-            pe: context of the configured encoding (used by the kinds in ``pe_blocks``).
-            plain: context without positional encoding (used by the other kinds).
+            contexts: ``{"frame": ..., "global": ...}``, the PE context each kind of block
+                uses (of the encodings :meth:`encoding_of` names).
             patch_offsets: ``(B * S, h * w, C)`` added to the backbone's patch tokens (a ray
                 embedding), or ``None``.
 
@@ -132,7 +148,6 @@ class Aggregator(nn.Module):
             patches = patches + patch_offsets.to(patches.dtype)
         tokens = torch.cat([self.special_tokens(B, S).to(patches.dtype), patches], dim=1)
         T, C = tokens.shape[1:]
-        contexts = {kind: pe if kind in self.pe_blocks else plain for kind in ATTENTION_KINDS}
         checkpoint = self.gradient_checkpointing and self.training
         outputs: dict[int, Tensor] = {}
         latest: dict[str, list[Tensor]] = {}

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from mvdepth.geometry import validate_cameras
-from mvdepth.model.aggregator import Aggregator, grid_size
+from mvdepth.model.aggregator import ATTENTION_KINDS, Aggregator, grid_size
 from mvdepth.model.dpt_head import DPTHead
 from mvdepth.model.ray_embedding import RayEmbedding
 from mvdepth.pe import EncodingSpec, PEContext, resolve_encoding
@@ -106,21 +106,26 @@ class MVDepthModel(nn.Module):
             if extrinsics is None or intrinsics is None:
                 raise ValueError(f"encoding '{self.encoding}' embeds rays: pass the cameras")
             patch_offsets = self.ray_embedding(extrinsics, intrinsics, (H, W))
-        head_dim = self.aggregator.head_dim
-        specials = self.aggregator.patch_start_idx
-        pe = PEContext(
-            self.encoding,
-            head_dim=head_dim,
-            grid_size=grid,
-            viewmats=extrinsics,
-            intrinsics=intrinsics,
-            image_size=(H, W),
-            num_special_tokens=specials,
-            device=images.device,
-            validate=False,  # checked above, or trusted
-        )
-        plain = PEContext("none", head_dim=head_dim, grid_size=grid, num_special_tokens=specials)
-        return self.aggregator(images, pe, plain, patch_offsets)
+        # One context per distinct encoding: its camera matrices are computed once per forward
+        # and shared by all blocks that use it.
+        built: dict[EncodingSpec, PEContext] = {}
+        contexts = {}
+        for kind in ATTENTION_KINDS:
+            encoding = self.aggregator.encoding_of(kind, self.encoding)
+            if encoding not in built:
+                built[encoding] = PEContext(
+                    encoding,
+                    head_dim=self.aggregator.head_dim,
+                    grid_size=grid,
+                    viewmats=extrinsics if encoding.uses_cameras else None,
+                    intrinsics=intrinsics if encoding.uses_cameras else None,
+                    image_size=(H, W),
+                    num_special_tokens=self.aggregator.patch_start_idx,
+                    device=images.device,
+                    validate=False,  # checked above, or trusted
+                )
+            contexts[kind] = built[encoding]
+        return self.aggregator(images, contexts, patch_offsets)
 
     @property
     def needs_cameras(self) -> bool:

@@ -68,6 +68,7 @@ def build_train_data(cfg: DictConfig, rank: int, world_size: int):
                 num_views=int(data.views[1]),
                 image_size=(width, width),
                 seed=int(cfg.seed),
+                centres=data.centres,
                 **options,
             )  # fmt: skip
         )

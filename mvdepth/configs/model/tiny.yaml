@@ -17,6 +17,7 @@ aggregator:
   aa_order: [frame, global]
   aa_block_size: 1
   pe_blocks: [frame, global]
+  frame_encoding: null  # or rope: VGGT's full-head RoPE in frame blocks, the PE in global ones
   gradient_checkpointing: false
   compile: false  # torch.compile the blocks
 head:
