@@ -134,6 +134,10 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
     run_study(study, elsewhere, jobs=1, results=moved, progress=False)
     assert (elsewhere / "table.md").read_text() == table
     assert (elsewhere / "curves-trajectory-orbit.png").is_file()
+    # --no-train: what is there is tabulated, nothing is launched (another seed is missing).
+    more = Study.load(preset, ["threads_per_run=1", "seeds=[0,1]"])
+    run_study(more, elsewhere, results=moved, train=False, progress=False)
+    assert "| rope | 1 |" in (elsewhere / "table.md").read_text()
     # A row trained with other settings than the preset now asks for is refused, by name.
     changed = Study.load(preset, ["threads_per_run=1", "seeds=[0]", "overrides=[train.steps=3]"])
     with pytest.raises(

@@ -288,17 +288,20 @@ def run_study(
     jobs: int = 1,
     items: int | None = None,
     results: Path | None = None,
+    train: bool = True,
     progress: bool = True,
 ) -> dict:
-    """Train what is neither finished nor recorded, evaluate every finished checkpoint, record
-    the runs in ``results`` (default ``<out>/results.jsonl``), write the table and figures."""
+    """Train what is neither finished nor recorded (unless ``train`` is false: then only what
+    is there is evaluated, e.g. while another process trains), evaluate every finished
+    checkpoint, record the runs in ``results`` (default ``<out>/results.jsonl``), write the
+    table and figures."""
     from tqdm.auto import tqdm
 
     out = Path(out)
     results = Path(results) if results else out / "results.jsonl"
     runs = study.runs(out)
     recorded = read_results(results, runs, out)
-    todo = [r for r in runs if not is_complete(r) and _key(r, out) not in recorded]
+    todo = [r for r in runs if not is_complete(r) and _key(r, out) not in recorded] if train else []
     failed = []
     bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc="runs", disable=not progress)
     with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:

@@ -41,10 +41,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--results", type=Path, help="the study's record (default: <out>/results.jsonl)"
     )
+    parser.add_argument(
+        "--no-train", action="store_true",
+        help="only evaluate, record and tabulate the runs already finished",
+    )  # fmt: skip
     args = parser.parse_intermixed_args(argv)
     study = Study.load(args.preset, args.overrides)
     out = args.out or Path("runs") / f"study-{study.name}"
-    result = run_study(study, out, jobs=args.jobs, items=args.items, results=args.results)
+    result = run_study(
+        study, out, jobs=args.jobs, items=args.items, results=args.results,
+        train=not args.no_train,
+    )  # fmt: skip
     print((out / "table.md").read_text())
     print("figures:", ", ".join(str(p) for p in result["figures"]))
     if result["failed"]:
