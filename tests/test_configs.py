@@ -91,3 +91,34 @@ def test_train_help_names_itself_and_lists_the_choosable_groups():
     assert "experiment: demo, paper_depth" in groups and "pe: ablation, dppe_dual" in groups
     assert "  study:" not in groups and "accelerate" not in groups
     assert "prope      qk=KRt+2D        vo=KRt+2D" in text
+
+
+def test_every_switch_in_the_paper_fidelity_page_composes():
+    """docs/paper-fidelity.md's "how to switch" overrides are keys of experiment=paper_depth."""
+    import re
+    from pathlib import Path
+
+    from mvdepth.config import compose
+
+    page = (Path(__file__).parents[1] / "docs" / "paper-fidelity.md").read_text()
+    switches = [
+        row.split("|")[-2] for row in page.splitlines() if row.startswith("| ") and "---" not in row
+    ][1:]
+    overrides = [
+        o
+        for cell in switches
+        for o in re.findall(r"`(\+?(?:data|model|train|loss)\.[^`\s]+=[^`\s]+)`", cell)
+    ]
+    assert len(overrides) >= 10
+    for override in overrides:
+        if "<" in override:  # a placeholder value (a weights path)
+            override = override.split("=")[0] + "=none"
+        compose(["experiment=paper_depth", override])
+    # Keys named without a value exist in the composed config.
+    from omegaconf import OmegaConf
+
+    paper = compose(["experiment=paper_depth"])
+    keys = [k for cell in switches for k in re.findall(r"`((?:data|train|loss)\.[\w.<>]+)`", cell)]
+    assert len(keys) >= 8
+    for key in keys:
+        assert OmegaConf.select(paper, key.replace("<i>", "0"), default="absent") != "absent", key
