@@ -22,6 +22,24 @@ GROUPS = ("model", "pe", "data", "experiment")
 ``accelerate/`` beside them are the study tool's presets and launcher files, not groups."""
 
 
+def _ablation_name(qk: str, vo: str, *options) -> str:
+    """``pe=ablation``'s name: ``qk_<stream>__vo_<stream>``, then ``__<option>_<value>`` for each
+    option (given in ``pe/ablation.yaml``'s order) that differs from that file's default, so a
+    run directory says everything that was trained
+    (``qk_tadd+2D__vo_tadd+2D__tadd_attention_blockwise``)."""
+    defaults = OmegaConf.load(CONFIG_DIR / "pe" / "ablation.yaml")
+    keys = [key for key in defaults if key not in ("name", "qk", "vo")]
+    extra = [
+        f"{key}_{value}"
+        for key, value in zip(keys, options, strict=True)
+        if str(defaults[key]) != str(value)
+    ]
+    return "__".join([f"qk_{qk}", f"vo_{vo}", *extra])
+
+
+OmegaConf.register_new_resolver("ablation_name", _ablation_name, replace=True)
+
+
 def group_options(group: str) -> list[str]:
     """The options of a config group: its YAML files' names, sorted."""
     return sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))

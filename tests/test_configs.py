@@ -41,6 +41,18 @@ def test_ablation_config_takes_the_ray_options():
     default = OmegaConf.to_container(OmegaConf.load(PE_CONFIGS / "ablation.yaml"), resolve=True)
     # Named from its streams, so a run directory says what was trained.
     assert default["name"] == "qk_P+2D__vo_P+2D"
+    # Any option off its default is in the name too: runs of different encodings never share
+    # a folder.
+    from mvdepth.config import compose
+
+    blockwise = compose(
+        ["pe=ablation", "pe.qk=tadd+2D", "pe.vo=tadd+2D", "pe.tadd_attention=blockwise"]
+    )
+    assert blockwise.pe.name == "qk_tadd+2D__vo_tadd+2D__tadd_attention_blockwise"
+    ray = compose(
+        ["pe=ablation", "pe.qk=Rt+2D", "pe.vo=Rt+2D", "pe.cameras=ray", "pe.angle_scale=2"]
+    )
+    assert ray.pe.name == "qk_Rt+2D__vo_Rt+2D__cameras_ray__angle_scale_2"
     assert resolve_encoding(default) == resolve_encoding(
         {"name": "qk_P+2D__vo_P+2D", "qk": "P+2D", "vo": "P+2D"}
     )

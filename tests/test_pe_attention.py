@@ -42,6 +42,10 @@ ABLATIONS = (
         {"qk": "P+2D", "vo": "tadd(KR,t)+2D"},  # the paper's tAdd (translation without Kn)
         {"qk": "none", "vo": "tadd(R,t)"},
         {"qk": "dual(Rt)", "vo": "dual(KRt)"},
+        # The paper's block-wise tAdd (appendix A): rotation and translation scores apart.
+        {"qk": "tadd+2D", "vo": "tadd+2D", "tadd_attention": "blockwise"},
+        {"qk": "tadd(R,t)", "vo": "tadd(R,t)", "tadd_attention": "blockwise"},
+        {"qk": "tadd+2D", "vo": "none", "tadd_attention": "blockwise"},
     ]
 )
 # Ray-space options beyond the presets: grid RoPE on ray frames (UCPE's released pipeline),
@@ -232,6 +236,46 @@ def test_tadd_rotation_and_translation_blocks(translation):
     trans_dims = [6 * n + 3 + i for n in range(5) for i in range(3)]
     torch.testing.assert_close(out_moved[..., rot_dims], out[..., rot_dims], rtol=1e-10, atol=1e-10)
     assert (out_moved[..., trans_dims] - out[..., trans_dims]).abs().max() > 1e-3
+
+
+def test_blockwise_tadd_is_the_papers_formula():
+    """Appendix A written out for one head without RoPE (qk = vo = tadd(R,t), head dim 12:
+    rotation dims [0:3] + [6:9], translation dims [3:6] + [9:12]):
+
+        s^R_ij = q_i^R . g^R(i) g^R(j)^-1 k_j^R / sqrt(d/2)
+        s^t_ij = (q_i^t + g^t(i)) . (k_j^t + g^t(j)) / sqrt(d/2)
+        o^R_i = g^R(i) sum_j a^R_ij g^R(j)^-1 v_j^R
+        o^t_i = g^t(i) + sum_j a^t_ij (v_j^t - g^t(j))
+
+    with g^R = I (x) R, g^t = 1 (x) t. mvdepth follows the authors' code on q/k, subtracting t
+    (q - t_i).(k - t_j): the paper's formula with the translation dims of q and k negated."""
+    shape = (1, 3, 1, (2, 2), 0, 12, (28, 28))
+    q, k, v, kwargs = make_case(shape)
+    encoding = {"qk": "tadd(R,t)", "vo": "tadd(R,t)", "tadd_attention": "blockwise"}
+    out = multiview_attention(q, k, v, encoding=encoding, **kwargs)
+    rot, trans = [0, 1, 2, 6, 7, 8], [3, 4, 5, 9, 10, 11]
+    frame = torch.arange(q.shape[2]) // 4
+    rotation = kwargs["viewmats"][0, frame, :3, :3]  # (N, 3, 3)
+    t = kwargs["viewmats"][0, frame, :3, 3]  # (N, 3)
+    g_r = torch.stack([torch.block_diag(r, r) for r in rotation])  # I_2 (x) R, (N, 6, 6)
+    g_t = t.repeat(1, 2)  # 1_2 (x) t, (N, 6)
+    q0, k0, v0 = q[0, 0], k[0, 0], v[0, 0]
+    sign = torch.ones(12, dtype=torch.float64)
+    sign[trans] = -1.0  # the authors' code's sign convention on q/k
+    qp, kp = q0 * sign, k0 * sign
+    rel = g_r[:, None] @ torch.linalg.inv(g_r)[None]  # (N, N, 6, 6)
+    s_r = torch.einsum("ia,ijab,jb->ij", qp[:, rot], rel, kp[:, rot]) / math.sqrt(6)
+    s_t = (qp[:, trans] + g_t) @ (kp[:, trans] + g_t).T / math.sqrt(6)
+    a_r, a_t = s_r.softmax(-1), s_t.softmax(-1)
+    o_r = torch.einsum("ij,ijab,jb->ia", a_r, rel, v0[:, rot])
+    o_t = g_t + a_t @ (v0[:, trans] - g_t)
+    torch.testing.assert_close(out[0, 0, :, rot], o_r, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(out[0, 0, :, trans], o_t, rtol=1e-10, atol=1e-10)
+    # Guard: the joint form (one softmax) gives another result.
+    joint = multiview_attention(q, k, v, encoding=dict(encoding, tadd_attention="joint"), **kwargs)
+    assert (joint - out).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="blockwise"):
+        resolve_encoding({"qk": "P+2D", "vo": "tadd+2D", "tadd_attention": "blockwise"})
 
 
 def test_dual_puts_translation_only_in_the_homogeneous_dim():

@@ -13,7 +13,10 @@ Per matrix stream with matrix ``M`` per frame: ``q' = M_i^T q``, ``k' = M_j^-1 k
 ``v' = M_j^-1 v``, ``out = M_i out'``. RoPE is the matrix stream with ``M = R(theta)^T``.
 tAdd (6-blocks ``[rot | trans]``): ``v_rot <- A_j^-1 v_rot``, ``v_trans <- v_trans - b_j``,
 ``out_rot <- A_i out_rot``, ``out_trans <- out_trans + b_i``; on queries/keys (the authors' code)
-``q_rot <- A_i^T q_rot``, ``k_rot <- A_j^-1 k_rot`` and both translations ``- b``.
+``q_rot <- A_i^T q_rot``, ``k_rot <- A_j^-1 k_rot`` and both translations ``- b`` (the paper's
+appendix writes ``+ b``: the same up to the sign of the learnt translation dims). With
+``tadd_attention=blockwise`` (the paper's appendix A) the rotation and translation dims are
+attended separately, each with its own softmax (:meth:`PEContext._kernel`).
 
 All per-frame matrices and RoPE tables are built once in :class:`PEContext`; a model builds one
 context per forward and shares it across its layers.
@@ -319,6 +322,12 @@ class PEContext:
                 if positions.ndim == 4:  # per token (B, S, T, .) -> (B, 1, S, T, .)
                     cos, sin = _broadcast(cos, True), _broadcast(sin, True)
                 tables[dims] = cos, sin
+        groups = self.spec.score_groups(head_dim)
+        self.groups = (
+            None
+            if groups is None
+            else [torch.tensor(group, device=self.device) for group in groups]
+        )
         self.qk = _StreamTransforms(
             self.spec.qk, "qk", head_dim, cameras, tables.get(self.spec.qk.layout(head_dim)[1])
         )
@@ -337,7 +346,7 @@ class PEContext:
         Returns:
             ``(B, heads, S * T, D)`` in ``q``'s dtype.
         """
-        return self.decode(F.scaled_dot_product_attention(*self.encode(q, k, v)))
+        return self.decode(self._kernel(*self.encode(q, k, v)))
 
     def frame_attention(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
         """Attention inside each frame (VGGT's frame blocks).
@@ -351,7 +360,7 @@ class PEContext:
         remains; per-token cameras (ray frames) and ray-angle RoPE are applied in full.
         """
         encoded = self.encode(q, k, v, frame=True)
-        return self.decode(F.scaled_dot_product_attention(*encoded), frame=True)
+        return self.decode(self._kernel(*encoded), frame=True)
 
     def encode(
         self, q: Tensor, k: Tensor, v: Tensor, *, frame: bool = False
@@ -380,6 +389,20 @@ class PEContext:
         return restore(self._apply(self.vo, to5(out), "second", with_camera))
 
     # -- internals ---------------------------------------------------------------------------
+
+    def _kernel(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+        """Attention of the encoded ``q, k, v``: one SDPA call, or with
+        ``tadd_attention=blockwise`` one per score group (rotation, translation dims), each
+        with its own softmax and SDPA's ``1/sqrt(group dims)``; the groups are gathered with
+        index tensors built once, so the extra work is ``O(N d)``."""
+        if self.groups is None:
+            return F.scaled_dot_product_attention(q, k, v)
+        out = torch.empty_like(v)
+        for index in self.groups:
+            index = index.to(q.device)
+            picked = (x.index_select(-1, index) for x in (q, k, v))
+            out.index_copy_(-1, index, F.scaled_dot_product_attention(*picked))
+        return out
 
     def _apply(self, stream: _StreamTransforms, x: Tensor, which: str, with_camera: bool):
         work = torch.promote_types(x.dtype, self.dtype)

@@ -7,7 +7,9 @@ per token (tAdd is affine). Then, for each pair ``(i, j)``,
 
     s_ij = q~_i^T (Q_i^T J K_j) k~_j / sqrt(D),    out_i = sum_j softmax_j(s_ij) (O_i V_j) v~_j
 
-with ``x~ = [x; 1]``, ``J = diag(1, ..., 1, 0)`` and per-token operators ``Q, K, V, O``.
+with ``x~ = [x; 1]``, ``J = diag(1, ..., 1, 0)`` and per-token operators ``Q, K, V, O``. With
+``tadd_attention=blockwise`` each group of dims ``g`` has its own ``J_g`` (ones on ``g``),
+``1/sqrt(|g|)`` and softmax, and output dims in ``g`` take that group's weights.
 
 Token rays (``cameras=ray``, ``rope_positions=angles``) are rebuilt here token by token: the
 patch-centre pixel is unprojected with ``inv(K)``, the ray frame is assembled as a
@@ -194,7 +196,8 @@ def naive_multiview_attention(
 ) -> Tensor | tuple[Tensor, Tensor]:
     """Float64 per-pair reference; same arguments as :func:`mvdepth.pe.multiview_attention`.
 
-    With ``return_scores`` also returns the pre-softmax scores ``(B, heads, N, N)``.
+    With ``return_scores`` also returns the pre-softmax scores ``(B, heads, N, N)`` (with
+    ``tadd_attention=blockwise`` one per group, stacked in front).
     """
     spec = resolve_encoding(encoding)
     B, heads, N, D = q.shape
@@ -230,11 +233,21 @@ def naive_multiview_attention(
     q_op, k_op, v_op, o_op = map(tokens, (q_op, k_op, v_op, o_op))
     ones = torch.ones(B, heads, N, 1, dtype=torch.float64)
     qh, kh, vh = (torch.cat([x.double(), ones], dim=-1) for x in (q, k, v))
-    j_mask = torch.ones(D + 1, dtype=torch.float64)
-    j_mask[D] = 0.0
-    pair_scores = torch.einsum("biac,a,bjad->bijcd", q_op, j_mask, k_op)  # Q_i^T J K_j
     pair_values = torch.einsum("biac,bjcd->bijad", o_op, v_op)  # O_i V_j
-    scores = torch.einsum("bhic,bijcd,bhjd->bhij", qh, pair_scores, kh) / math.sqrt(D)
-    weights = scores.softmax(dim=-1)
-    out = torch.einsum("bhij,bijad,bhjd->bhia", weights, pair_values, vh)[..., :D]
+    # One score per group of dims (all D but the homogeneous one; tAdd's blockwise form: its
+    # rotation and its translation dims), each with its softmax and 1/sqrt(group dims); output
+    # dim a takes the weights of its group.
+    groups = spec.score_groups(D) or [list(range(D))]
+    out = torch.zeros(B, heads, N, D, dtype=torch.float64)
+    all_scores = []
+    for group in groups:
+        j_mask = torch.zeros(D + 1, dtype=torch.float64)
+        j_mask[group] = 1.0
+        pair_scores = torch.einsum("biac,a,bjad->bijcd", q_op, j_mask, k_op)  # Q_i^T J K_j
+        scores = torch.einsum("bhic,bijcd,bhjd->bhij", qh, pair_scores, kh) / math.sqrt(len(group))
+        weights = scores.softmax(dim=-1)
+        values = torch.einsum("bhij,bijad,bhjd->bhia", weights, pair_values, vh)
+        out[..., group] = values[..., group]
+        all_scores.append(scores)
+    scores = all_scores[0] if len(all_scores) == 1 else torch.stack(all_scores)
     return (out, scores) if return_scores else out

@@ -24,8 +24,9 @@ RoPE on the second half; a stream with only one of them puts it on all head dims
 The paper's ablations are spelled ``qk`` x ``vo`` in ``{none, 2D, P, P+2D}`` (Tables 1-2) and
 ``vo`` in ``{KRt, Rt, KR, Kt, K, R, t, none}`` each ``+2D`` with ``qk = P+2D`` (Table 3).
 
-Three options say where the streams' cameras and positions come from, and whether rays also enter
-the tokens (the ray-space encodings of the paper's extended comparison):
+Options say where the streams' cameras and positions come from, whether rays also enter the
+tokens (the ray-space encodings of the paper's extended comparison), and how tAdd's scores
+combine:
 
 ``cameras``
     ``frame`` (default): one world-to-camera matrix and one ``Kn`` per frame. ``ray``: UCPE's
@@ -35,6 +36,10 @@ the tokens (the ray-space encodings of the paper's extended comparison):
     ``grid`` (default): the patch row and column. ``angles``: the token ray's elevation and
     azimuth in radians times ``angle_scale``, as UCPE's ``rope_precompute_coeffs`` (its released
     Wan pipeline passes no such coefficients and so falls back to the patch grid: ``grid``).
+``tadd_attention``
+    ``joint`` (default, the authors' code): one softmax over the whole head. ``blockwise`` (the
+    paper's appendix A, for tAdd on q/k as in its Table 4b): the rotation and translation dims
+    get separate scores, softmaxes and ``1/sqrt(dims)`` (see :meth:`EncodingSpec.score_groups`).
 ``ray_map``
     ``none`` (default); ``plucker``: per-pixel Plücker rays ``(d, c x d)`` in the (normalised)
     world frame, patchified and added to the patch tokens by a zero-initialised linear embedding
@@ -57,7 +62,8 @@ CameraKind = Literal["matrix", "dual", "tadd"]
 CAMERA_SOURCES = ("frame", "ray")
 ROPE_POSITIONS = ("grid", "angles")
 RAY_MAPS = ("none", "plucker", "camray")
-ENCODING_OPTIONS = ("cameras", "rope_positions", "angle_scale", "ray_map")
+TADD_ATTENTION = ("joint", "blockwise")
+ENCODING_OPTIONS = ("cameras", "rope_positions", "angle_scale", "ray_map", "tadd_attention")
 
 
 @dataclass(frozen=True)
@@ -146,12 +152,14 @@ class EncodingSpec:
     rope_positions: str = "grid"
     angle_scale: float = 1.0
     ray_map: str = "none"
+    tadd_attention: str = "joint"
 
     def __post_init__(self) -> None:
         for field, allowed in (
             ("cameras", CAMERA_SOURCES),
             ("rope_positions", ROPE_POSITIONS),
             ("ray_map", RAY_MAPS),
+            ("tadd_attention", TADD_ATTENTION),
         ):
             if getattr(self, field) not in allowed:
                 raise ValueError(
@@ -173,6 +181,34 @@ class EncodingSpec:
                     )
         if self.rope_positions == "angles" and not any(s.rope for s in streams):
             raise ValueError("rope_positions=angles needs a 2D term in the qk or vo stream")
+        if self.tadd_attention == "blockwise":
+            tadd_qk = self.qk.camera is not None and self.qk.camera.kind == "tadd"
+            vo_fits = self.vo.is_identity or (
+                self.vo.camera is not None
+                and self.vo.camera.kind == "tadd"
+                and self.vo.rope == self.qk.rope
+            )
+            if not tadd_qk or not vo_fits:
+                raise ValueError(
+                    f"tadd_attention=blockwise splits the scores into tAdd's rotation and "
+                    f"translation dims: it needs tadd on qk and on vo with the same 2D term (or "
+                    f"a plain vo), got qk={self.qk} vo={self.vo}"
+                )
+
+    def score_groups(self, head_dim: int) -> tuple[list[int], list[int]] | None:
+        """``tadd_attention=blockwise``: the head dims of the rotation scores and of the
+        translation scores (each gets its own softmax and ``1/sqrt(len)``); else ``None``.
+
+        The translation group is the ``trans`` half of every 6-block; the rotation group is
+        everything else: the ``rot`` halves, the dims tAdd passes through and the 2D RoPE dims
+        (the paper's appendix A leaves RoPE out; here it joins the multiplicative block). With
+        ``tadd+2D`` at head dim 64 that is 47 and 15 dims."""
+        if self.tadd_attention != "blockwise":
+            return None
+        camera_dims, _ = self.qk.layout(head_dim)
+        trans = [6 * n + 3 + i for n in range(camera_dims // 6) for i in range(3)]
+        taken = set(trans)
+        return [d for d in range(head_dim) if d not in taken], trans
 
     def __str__(self) -> str:
         if self.name:
