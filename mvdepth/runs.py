@@ -229,16 +229,20 @@ STORED_CONFIG_UPGRADES = {
     "train.val_items": None,
     "train.keep_every": None,
     "model.aggregator.frame_encoding": None,
+    "pe.tadd_attention": "joint",
 }
 """Keys added to the configs after runs were stored, with what those runs did: a stored config
 lacking one means that value (:func:`stored_config`)."""
 
 
-def stored_config(raw: Mapping | DictConfig) -> DictConfig:
+def stored_config(raw: Mapping | DictConfig, like: DictConfig | None = None) -> DictConfig:
     """A run's stored config (``config.yaml`` or a checkpoint's ``config``) with the keys of
-    :data:`STORED_CONFIG_UPGRADES` it predates filled in, so old runs resume and load."""
+    :data:`STORED_CONFIG_UPGRADES` it predates filled in, so old runs resume and load; with
+    ``like`` (the requested config of a resume) only the keys that ``like`` has."""
     cfg = OmegaConf.create(raw if isinstance(raw, DictConfig) else dict(raw))
     for key, value in STORED_CONFIG_UPGRADES.items():
+        if like is not None and OmegaConf.select(like, key, default=_ABSENT) is _ABSENT:
+            continue
         if OmegaConf.select(cfg, key, default=_ABSENT) is _ABSENT:
             OmegaConf.update(cfg, key, value, force_add=True)
     return cfg
@@ -256,7 +260,10 @@ def check_resume(
         ResumeMismatchError: naming every differing key with both values; only
             :data:`RESUMABLE_KEYS` may change.
     """
-    differences = config_differences(stored_config(stored), requested, RESUMABLE_KEYS)
+    requested = OmegaConf.create(requested) if not isinstance(requested, DictConfig) else requested
+    differences = config_differences(
+        stored_config(stored, like=requested), requested, RESUMABLE_KEYS
+    )
     if differences:
         listed = "; ".join(f"{key}: {old!r} -> {new!r}" for key, old, new in differences)
         raise ResumeMismatchError(

@@ -464,3 +464,29 @@ def test_checkpoints_at_multiples_of_keep_every_stay(tmp_path):
     for step in range(2, 31, 2):
         save_checkpoint({"step": step}, tmp_path, step, keep=2, keep_every=10)
     assert [checkpoint_step(p) for p in list_checkpoints(tmp_path)] == [10, 20, 28, 30]
+
+
+def test_runs_stored_before_a_key_existed_resume_and_load(tmp_path):
+    """A checkpoint's config from before data.centres, val_items, keep_every, frame_encoding and
+    tadd_attention existed resumes under today's config (those keys read as what old runs did)
+    and is refused for a real change."""
+    from omegaconf import OmegaConf
+
+    from mvdepth.config import compose
+    from mvdepth.runs import ResumeMismatchError, check_resume, stored_config
+
+    requested = compose(["experiment=demo", "pe=ablation"])
+    old = OmegaConf.to_container(requested, resolve=True)
+    for section, key in (("data", "centres"), ("train", "val_items"), ("train", "keep_every"),
+                         ("model", "aggregator"), ("pe", "tadd_attention")):  # fmt: skip
+        if section == "model":
+            del old["model"]["aggregator"]["frame_encoding"]
+        else:
+            del old[section][key]
+    check_resume(old, requested, tmp_path / "checkpoint-00000010.pt")
+    preset = compose(["experiment=demo", "pe=prope"])  # a preset has no tadd_attention key
+    check_resume(OmegaConf.to_container(preset, resolve=True), preset, tmp_path / "c.pt")
+    assert stored_config(old).data.centres == "others"
+    old["data"]["centres"] = "all"
+    with pytest.raises(ResumeMismatchError, match="data.centres: 'all' -> 'others'"):
+        check_resume(old, requested, tmp_path / "checkpoint-00000010.pt")
