@@ -40,15 +40,36 @@ def val_rows(steps, values, dataset: str = "co3d", metric: str = "l1") -> list[d
 
 
 def test_ema_irregular_spacing_by_hand():
+    """Bias-corrected: the first point is the first value, then m / w with
+    m_i = d_i m_{i-1} + (1 - d_i) v_i, w_i = d_i w_{i-1} + (1 - d_i), d_0 = d_1."""
     steps, values = np.array([0, 1000, 3000, 3500]), np.array([1.0, 0.0, 0.0, 2.0])
-    # d = 0.5 ** (delta / 1000): 0.5, 0.25, 0.5 ** 0.5
-    d3 = 0.5**0.5
-    expected = [1.0, 0.5, 0.125, d3 * 0.125 + (1 - d3) * 2.0]
+    d = [0.5, 0.5, 0.25, 0.5**0.5]  # 0.5 ** (delta / 1000), the first repeated
+
+    def by_hand(d):
+        m = w = 0.0
+        out = []
+        for di, v in zip(d, values, strict=True):
+            m, w = di * m + (1 - di) * v, di * w + (1 - di)
+            out.append(m / w)
+        return out
+
+    expected = by_hand(d)
+    assert expected[0] == 1.0 and expected[1] == pytest.approx(1 / 3)
     np.testing.assert_allclose(ema(steps, values, 0.5), expected)
-    # per=500 doubles the exponents: d = 0.25, 0.0625, 0.5
-    np.testing.assert_allclose(
-        ema(steps, values, 0.5, per=500), [1.0, 0.25, 0.015625, 0.5 * 0.015625 + 0.5 * 2.0]
-    )
+    # per=500 doubles the exponents.
+    np.testing.assert_allclose(ema(steps, values, 0.5, per=500), by_hand([x * x for x in d]))
+    # The untrained first value is not a prior: a short run's last point follows its values
+    # (the old form kept d^n of the first value: 0.05 ** 3 here would still weigh it).
+    late = ema(np.arange(0, 4000, 500), np.r_[10.0, np.ones(7)], 0.95, per=12.5)
+    assert late[-1] == pytest.approx(1.0, abs=1e-3)
+
+
+def test_relative_smoothing_follows_the_run_length(tmp_path):
+    from mvdepth.eval.curves import relative_ema_per
+
+    short = load_runs([write_run(tmp_path / "a", "rope", 0, val_rows([0, 3000], [2.0, 1.0]))])
+    long = load_runs([write_run(tmp_path / "b", "rope", 0, val_rows([0, 240000], [2.0, 1.0]))])
+    assert relative_ema_per(short) == pytest.approx(12.5) and relative_ema_per(long) == 1000
 
 
 def test_ema_decay_zero_is_identity_and_bad_input_is_rejected():
@@ -79,9 +100,8 @@ def test_aggregate_mean_and_std_over_seeds(tmp_path):
     assert gta.n_seeds == 1 and np.all(gta.std == 0)
     np.testing.assert_allclose(gta.mean, [5.0, 6.0, 7.0])
     # smoothing happens per run, before the mean: decay 0.5 per 1k, steps 500 apart
-    d = 0.5**0.5
-    seed0 = [1.0, d * 1 + (1 - d) * 2, d * (d + (1 - d) * 2) + (1 - d) * 3]
-    seed1 = [3.0, d * 3 + (1 - d) * 4, d * (d * 3 + (1 - d) * 4) + (1 - d) * 8]
+    seed0 = ema([0, 500, 1000], [1.0, 2.0, 3.0], 0.5)
+    seed1 = ema([0, 500, 1000], [3.0, 4.0, 8.0], 0.5)
     smoothed = aggregate(runs, "co3d", "l1", decay=0.5)["rope"]
     np.testing.assert_allclose(smoothed.mean, (np.array(seed0) + np.array(seed1)) / 2)
 
@@ -95,10 +115,14 @@ def test_aggregate_uses_shared_steps_and_warns(tmp_path):
     assert str(a) in str(record[0].message) and str(b) in str(record[0].message)
     np.testing.assert_array_equal(result.steps, [0, 1000])
     # each run is smoothed over all its own points, then read at the shared steps
-    d = 0.5**0.5
-    seed0_at_1000 = d * (d * 1 + (1 - d) * 2) + (1 - d) * 3
-    seed1_at_1000 = 0.5 * 3 + 0.5 * 5
-    np.testing.assert_allclose(result.mean, [2.0, (seed0_at_1000 + seed1_at_1000) / 2])
+    np.testing.assert_allclose(
+        result.mean,
+        [2.0, (ema([0, 500, 1000], [1, 2, 3], 0.5)[2] + ema([0, 1000], [3, 5], 0.5)[1]) / 2],
+    )
+    d = 0.5**0.5  # seed 0 by hand: d_0 = d_1 = d_2 = d
+    m = d * (d * (1 - d) * 1 + (1 - d) * 2) + (1 - d) * 3
+    w = d * (d * (1 - d) + (1 - d)) + (1 - d)
+    assert ema([0, 500, 1000], [1, 2, 3], 0.5)[2] == pytest.approx(m / w)
 
 
 def test_aggregate_without_shared_steps_raises_naming_runs(tmp_path):
@@ -215,14 +239,15 @@ def test_summary_table_and_script(tmp_path):
     assert table.splitlines() == [
         "| PE | arkit | co3d |",
         "| --- | --- | --- |",
-        "| gta | 5.5000 ± 0.0000 (n=1, step 1000) | – |",
-        f"| rope | – | 2.5000 ± {2**0.5:.4f} (n=2, step 1000) |",  # smoothed: 1.5, 3.5
+        "| gta | 5.6667 ± 0.0000 (n=1, step 1000) | – |",
+        f"| rope | – | 2.6667 ± {2**0.5:.4f} (n=2, step 1000) |",  # smoothed: 5/3, 11/3
     ]
     out = tmp_path / "fig" / "curves"
     command = [sys.executable, str(ROOT / "tools" / "plot_curves.py"), str(tmp_path / "runs"),
-               "--out", str(out), "--ema", "0.5", "--datasets", "co3d", "arkit"]  # fmt: skip
+               "--out", str(out), "--ema", "0.5", "--ema-per", "1000",
+               "--datasets", "co3d", "arkit"]  # fmt: skip
     text = subprocess.run(command, capture_output=True, text=True, check=True).stdout
-    assert "| PE | co3d | arkit |" in text and "2.5000 ± 1.4142 (n=2, step 1000)" in text
+    assert "| PE | co3d | arkit |" in text and "2.6667 ± 1.4142 (n=2, step 1000)" in text
     assert out.with_suffix(".png").is_file() and out.with_suffix(".pdf").is_file()
     failed = subprocess.run([*command[:2], str(tmp_path / "nope")], capture_output=True, text=True)
     assert failed.returncode == 1 and f"error: {tmp_path / 'nope'}: no such run" in failed.stderr

@@ -9,6 +9,7 @@ import sys
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -415,6 +416,30 @@ def test_curves_from_metrics_with_a_torn_last_line(tmp_path):
     assert len(rows) == 43 and rows[-1] == {"step": 42, "train/loss": 0.1}
     png = plot_curves(metrics, tmp_path / "curves.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 10_000
+
+
+@pytest.mark.parametrize("low, high", [(1.2, 1.9), (0.7, 1.3), (0.01, 10.0), (3.0, 300.0)])
+def test_the_loss_axis_is_readable_at_any_range(low, high):
+    """At least three labelled ticks inside the data range, for a short run whose loss moves
+    little as for a long one that falls by decades."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mvdepth.train.plots import loss_axis
+
+    fig, ax = plt.subplots()
+    losses = np.geomspace(high, low, 50)
+    ax.plot(np.arange(50), losses)
+    loss_axis(ax, losses)
+    fig.canvas.draw()
+    inside = [
+        t.get_text() for t in ax.get_yticklabels()
+        if t.get_text() and low <= t.get_position()[1] <= high
+    ]  # fmt: skip
+    plt.close(fig)
+    assert len(inside) >= 3, inside
 
 
 def test_bad_training_settings_fail_at_start(tmp_path):

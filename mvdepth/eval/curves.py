@@ -144,9 +144,11 @@ def load_runs(paths: Sequence[str | Path]) -> list[Run]:
 
 
 def ema(steps: np.ndarray, values: np.ndarray, decay: float, per: float = 1000) -> np.ndarray:
-    """Exponential moving average with ``decay`` per ``per`` iterations, for irregular steps:
-    ``ema[0] = values[0]``, ``ema[i] = d * ema[i-1] + (1 - d) * values[i]`` with
-    ``d = decay ** ((steps[i] - steps[i-1]) / per)``. ``decay=0`` returns the values."""
+    """Bias-corrected exponential moving average with ``decay`` per ``per`` iterations, for
+    irregular steps: ``m_i = d_i m_{i-1} + (1 - d_i) v_i`` and ``w_i = d_i w_{i-1} + (1 - d_i)``
+    from ``m = w = 0``, returning ``m_i / w_i``, with ``d_i = decay ** ((s_i - s_{i-1}) / per)``
+    (``d_0 = d_1``). The first point is the first value and no point is a prior: an early
+    untrained value weighs as much as any other of its age. ``decay=0`` returns the values."""
     steps, values = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
     if steps.ndim != 1 or steps.shape != values.shape:
         raise ValueError(f"steps {steps.shape} and values {values.shape}: need equal 1-D shapes")
@@ -156,11 +158,33 @@ def ema(steps: np.ndarray, values: np.ndarray, decay: float, per: float = 1000) 
         raise ValueError(f"per must be positive, got {per}")
     if np.any(np.diff(steps) <= 0):
         raise ValueError("steps must be strictly increasing")
+    if decay == 0 or len(values) < 2:
+        return values.copy()
     weights = decay ** (np.diff(steps) / per)
-    out = values.copy()
-    for i, d in enumerate(weights, start=1):
-        out[i] = d * out[i - 1] + (1 - d) * values[i]
+    weights = np.concatenate([weights[:1], weights])
+    out = np.empty_like(values)
+    mean = norm = 0.0
+    for i, (d, value) in enumerate(zip(weights, values, strict=True)):
+        mean = d * mean + (1 - d) * value
+        norm = d * norm + (1 - d)
+        out[i] = mean / norm
     return out
+
+
+PAPER_RUN = 240_000
+"""Iterations of the paper's depth runs, whose curves use 0.95 per 1k iterations."""
+
+
+def relative_ema_per(runs: Sequence[Run], paper_per: float = 1000) -> float:
+    """The paper's smoothing at the runs' own length: ``paper_per`` iterations scaled by the
+    last step over :data:`PAPER_RUN` (a 3k-step run smooths over 12.5-step units, a 240k one
+    over 1k), so a short run is not averaged over most of its length."""
+    last = max(
+        (float(steps[-1]) for run in runs for m in run.curves.values() for steps, _ in m.values()
+         if len(steps)),
+        default=PAPER_RUN,
+    )  # fmt: skip
+    return paper_per * max(last, 1.0) / PAPER_RUN
 
 
 def _describe(run: Run, steps: np.ndarray) -> str:
@@ -303,9 +327,10 @@ def plot_pe_curves(
     datasets: Sequence[str] | None = None,
 ) -> list[Path]:
     """One panel per validation dataset, one line per PE (mean over seeds of the EMA-smoothed
-    curves, ±1 std shaded when there are several seeds) and, for the L1, a dashed line at the
-    L1 of predicting the training mean depth; ``runs`` are :class:`Run` objects or
-    paths for :func:`load_runs`. Writes and returns ``out.png`` (150 dpi) and ``out.pdf``."""
+    curves over the faint raw means, ±1 std shaded when there are several seeds) and, for the
+    L1, a dashed line at the L1 of predicting the training mean depth; ``runs`` are
+    :class:`Run` objects or paths for :func:`load_runs`. Writes and returns ``out.png``
+    (150 dpi) and ``out.pdf``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
@@ -321,7 +346,11 @@ def plot_pe_curves(
     axes = fig.subplots(1, len(names), squeeze=False)[0]
     baseline_drawn = False
     for ax, name in zip(axes, names, strict=True):
+        raw = aggregate(loaded, name, metric, 0.0, ema_per) if ema else {}
         for pe, agg in aggregate(loaded, name, metric, ema, ema_per).items():
+            if pe in raw:  # the measured points beneath the smoothed line
+                ax.plot(raw[pe].steps, raw[pe].mean, color=colours[pe], linewidth=0.6,
+                        alpha=0.35, marker="o", markersize=2)  # fmt: skip
             ax.plot(agg.steps, agg.mean, color=colours[pe], linewidth=1.6)
             if agg.n_seeds > 1:
                 low, high = agg.mean - agg.std, agg.mean + agg.std
@@ -355,6 +384,7 @@ __all__ = [
     "ema",
     "load_runs",
     "plot_pe_curves",
+    "relative_ema_per",
     "summary_table",
     "validation_datasets",
 ]

@@ -9,6 +9,21 @@ import numpy as np
 from mvdepth.utils.io import read_jsonl
 
 
+def loss_axis(ax, losses: np.ndarray) -> None:
+    """A y axis with at least three labelled ticks for any range of losses: linear within one
+    decade, else logarithmic with ticks at 1, 2 and 5 of each decade."""
+    import matplotlib.ticker as ticker
+
+    positive = np.asarray(losses)[np.asarray(losses) > 0]
+    if not len(positive) or positive.max() / positive.min() < 10:
+        ax.yaxis.set_major_locator(ticker.MaxNLocator(nbins=6))
+        return
+    ax.set_yscale("log")
+    ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda y, _: f"{y:g}"))
+    ax.yaxis.set_minor_formatter(ticker.NullFormatter())
+
+
 def plot_curves(metrics: str | Path, out: str | Path) -> Path:
     """Training loss (raw and smoothed) and, per validation set, the normalised-scale L1 with
     the predict-the-mean-depth baseline; saved as a PNG at ``out``."""
@@ -16,7 +31,6 @@ def plot_curves(metrics: str | Path, out: str | Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import matplotlib.ticker
 
     rows = read_jsonl(metrics)
     train = [(r["step"], r["train/loss"]) for r in rows if "train/loss" in r]
@@ -29,9 +43,8 @@ def plot_curves(metrics: str | Path, out: str | Path) -> Path:
         if len(losses) > width:
             smooth = np.convolve(losses, np.ones(width) / width, mode="valid")
             axes[0].plot(steps[width - 1 :], smooth, color="C0", label=f"mean of {width} logs")
-    axes[0].set(title="training loss (L1 + gradient)", xlabel="step", yscale="log")
-    axes[0].yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-    axes[0].yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        loss_axis(axes[0], losses)
+    axes[0].set(title="training loss (L1 + gradient)", xlabel="step")
     axes[0].legend()
     for i, key in enumerate(val_keys):
         name = key[len("val/") : -len("/l1")]
