@@ -313,6 +313,24 @@ def load_trainable_weights(model: torch.nn.Module, weights: dict, source: str | 
         )
 
 
+def training_mean_depth(path: str | Path) -> float | None:
+    """The mean depth of the training targets a model file saw (the constant predictor any
+    model must beat): from a checkpoint's ``depth_stats``, for ``model.safetensors`` from its
+    run's newest checkpoint; ``None`` when there is none. Checkpoints are memory-mapped: only
+    the two numbers are read."""
+    path = Path(path)
+    if path.suffix != ".pt":
+        saved = RunDir.of(path).list_checkpoints()
+        if not saved:
+            return None
+        path = saved[-1]
+    state = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+    stats = state.get("depth_stats") if isinstance(state, dict) else None
+    if stats is None or float(stats[1]) == 0:
+        return None
+    return float(stats[0] / stats[1])
+
+
 def model_file(path: str | Path) -> Path:
     """The weights file that ``path`` stands for: a file as given, a run directory's
     ``model.safetensors`` if the run finished, else its newest checkpoint."""

@@ -98,6 +98,14 @@ def test_eval_reproduces_validation_and_resumes(trained_run, tmp_path, monkeypat
     assert units["dataset"]["absrel"] == pytest.approx(units["normalised"]["absrel"])
     table = (out / "results.md").read_text()
     assert "### synthetic (normalised scale)" in table and "checkpoint-00000004.pt" in table
+    # The final weights are the last checkpoint's: one row says so, no duplicate row; the
+    # constant predictor's row matches the trainer's closing baseline.
+    normalised = table.split("### synthetic (normalised scale)")[1].split("###")[0]
+    assert "checkpoint-00000004.pt (= final weights)" in normalised
+    assert "model.safetensors" not in normalised
+    (baseline,) = [line for line in normalised.splitlines() if "training mean depth" in line]
+    floor = summary["final"]["val/synthetic/mean_depth_l1"]
+    assert f"| {floor:.4f} |" in baseline
     assert (out / "results.csv").read_text().splitlines()[0].startswith("checkpoint,step,pe")
     assert len(json.loads((out / "results.json").read_text())) == 6
     # Deterministic: the same model evaluated afresh gives the same numbers.

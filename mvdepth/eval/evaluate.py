@@ -30,10 +30,10 @@ from mvdepth.validation import UNITS, build_val_sets, evaluate_dataset
 def _settings(
     alignment: str, max_depth: float | None, items: int | None, overrides: tuple[str, ...]
 ) -> dict:
-    return {
-        "alignment": alignment, "max_depth": max_depth, "items": items,
-        "overrides": list(overrides),
-    }  # fmt: skip
+    settings = {"alignment": alignment, "max_depth": max_depth, "items": items}
+    if overrides:  # rows without overrides keep the key set they always had
+        settings["overrides"] = list(overrides)
+    return settings
 
 
 def evaluate_checkpoints(
@@ -52,7 +52,7 @@ def evaluate_checkpoints(
     Rows already in ``out/results.jsonl`` for the same checkpoint and settings are not
     recomputed (resume); the tables are rewritten at the end.
     """
-    from mvdepth.runs import load_model
+    from mvdepth.runs import load_model, training_mean_depth
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -80,6 +80,7 @@ def evaluate_checkpoints(
             means = evaluate_dataset(
                 model, dataset, range(count), device=device, autocast=autocast,
                 alignment=alignment, max_depth=max_depth, units=missing, progress=name,
+                mean_depth=training_mean_depth(checkpoint),
             )  # fmt: skip
             rows = [
                 {
@@ -115,23 +116,62 @@ def _format(value) -> str:
     return "" if value is None else str(value)
 
 
+BASELINE = "predicting the training mean depth"
+"""The row of the constant predictor any model must beat (normalised tables, L1 only)."""
+
+
 def markdown_tables(rows: list[dict]) -> str:
-    """One Markdown table per (dataset, units): a row per checkpoint, a column per metric."""
+    """One Markdown table per (dataset, units): a row per checkpoint, a column per metric, and
+    at the normalised scale a last row for :data:`BASELINE` (the last checkpoint's, whose
+    training statistics are the run's). A run's ``model.safetensors`` holds its last
+    checkpoint's weights: where that checkpoint is in the table, its row says "= final
+    weights" and the duplicate row is left out."""
     parts = []
     for dataset, unit in sorted({(r["dataset"], r["units"]) for r in rows}):
         group = sorted(
             (r for r in rows if r["dataset"] == dataset and r["units"] == unit),
             key=lambda r: (r["step"] is None, r["step"] or 0, r["checkpoint"]),
         )
+        group, finals = _merge_final_weights(group)
         scale = "normalised scale" if unit == "normalised" else "dataset units"
         cells = [
-            [_format(c) for c in (Path(r["checkpoint"]).name, r["step"], r["samples"])]
+            [_format(c) for c in (_label(r, finals), r["step"], r["samples"])]
             + [_format(r[m]) for m in METRICS]
             for r in group
         ]
+        baseline = [r for r in group if "mean_depth_l1" in r]
+        if unit == "normalised" and baseline:
+            last = baseline[-1]
+            cells.append(
+                [BASELINE, _format(last["step"]), _format(last["samples"])]
+                + [_format(last["mean_depth_l1"]) if m == "l1" else "–" for m in METRICS]
+            )
         header = ("checkpoint", "step", "samples") + METRICS
         parts += [f"### {dataset} ({scale})\n", markdown_table(header, cells), ""]
     return "\n".join(parts)
+
+
+def _merge_final_weights(group: list[dict]) -> tuple[list[dict], set[str]]:
+    """Drop each ``model.safetensors`` row whose run's last checkpoint is in ``group``;
+    returns the rows kept and the checkpoints that stand for the final weights."""
+    from mvdepth.runs import RunDir
+
+    checkpoints = {r["checkpoint"]: r for r in group}
+    kept, finals = [], set()
+    for row in group:
+        run = RunDir.of(row["checkpoint"])
+        if Path(row["checkpoint"]) == run.model:
+            saved = run.list_checkpoints()
+            if saved and str(saved[-1]) in checkpoints:
+                finals.add(str(saved[-1]))
+                continue
+        kept.append(row)
+    return kept, finals
+
+
+def _label(row: dict, finals: set[str]) -> str:
+    name = Path(row["checkpoint"]).name
+    return f"{name} (= final weights)" if row["checkpoint"] in finals else name
 
 
 def write_tables(rows: list[dict], out: Path) -> None:
