@@ -25,6 +25,7 @@ from mvdepth.export import (
     filter_confidence,
     load_posed_views,
     predict_depth,
+    render_preview,
     sample_cloud,
     write_prediction,
 )
@@ -93,11 +94,22 @@ def test_ground_truth_cloud_lies_on_the_scene_surfaces(posed_scene, tmp_path):
     glb = trimesh.load(paths["glb"])
     kinds = sorted(type(g).__name__ for g in glb.geometry.values())
     assert kinds == ["Path3D"] * 3 + ["PointCloud"]
+    # glTF is Y-up: the GLB holds (x, -y, -z) of the world (OpenCV axes), the PLY the world.
+    flip = np.array([1.0, -1.0, -1.0])
+    glb_points = glb.geometry["cloud"].vertices
+    assert np.allclose(np.sort(glb_points[:, 0]), np.sort(cloud.points[:, 0]), atol=1e-5)
+    assert np.allclose(np.sort(glb_points[:, 1]), np.sort(-cloud.points[:, 1]), atol=1e-5)
     frustum = glb.geometry["camera_000"]
     apex = -world[0, :3, :3].T.numpy() @ world[0, :3, 3].numpy()
-    assert np.abs(frustum.vertices - apex).sum(axis=1).min() < 1e-4  # drawn from the centre
+    assert np.abs(frustum.vertices - apex * flip).sum(axis=1).min() < 1e-4  # from the centre
+    # The preview: a title band above each panel (not over the points), frusta drawn in.
     preview = cv2.imread(str(paths["preview"]))
-    assert preview.shape == (360, 964, 3) and (preview < 250).any(axis=2).mean() > 0.2
+    assert preview.shape == (390, 964, 3) and (preview[30:] < 250).any(axis=2).mean() > 0.2
+    assert (preview[:30, :480] == 245).all(axis=2).mean() > 0.9  # the band: text on plain grey
+    without = render_preview(cloud, tmp_path / "plain.png", world)
+    framed = cv2.imread(str(without))
+    colour = lambda im: ((im.max(-1).astype(int) - im.min(-1)) > 100).sum()  # noqa: E731
+    assert colour(preview) > colour(framed)  # the frusta add coloured lines
     down = export_cloud(cloud, tmp_path / "voxel", voxel_size=0.2)
     assert 0 < len(trimesh.load(down["ply"]).vertices) < len(cloud) / 4
 

@@ -170,6 +170,12 @@ def frustum_segments(
     return segments.numpy()
 
 
+OPENCV_TO_GLTF = np.diag([1.0, -1.0, -1.0])
+"""glTF is Y-up with the viewer looking down -Z; the cameras' world uses OpenCV's axes (y down,
+z forward). A GLB stores ``(x, -y, -z)`` of each world point so that glTF viewers show the
+scene upright; the PLY keeps the cameras' world frame as it is."""
+
+
 def write_glb(
     cloud: PointCloud,
     path: str | Path,
@@ -178,7 +184,8 @@ def write_glb(
     image_sizes: list[tuple[int, int]] | None = None,
     frustum_size: float | None = None,
 ) -> Path:
-    """A GLB scene: the cloud and, with cameras, one frustum per camera (trimesh).
+    """A GLB scene: the cloud and, with cameras, one frustum per camera (trimesh), in glTF's
+    Y-up axes (:data:`OPENCV_TO_GLTF`).
 
     ``image_sizes``: ``(H, W)`` per camera; ``frustum_size``: the frusta's depth in world units
     (default: 5 % of the cloud's extent).
@@ -186,7 +193,8 @@ def write_glb(
     import trimesh
 
     scene = trimesh.Scene()
-    scene.add_geometry(trimesh.PointCloud(cloud.points, colors=cloud.colors), geom_name="cloud")
+    points = cloud.points @ OPENCV_TO_GLTF.T.astype(cloud.points.dtype)
+    scene.add_geometry(trimesh.PointCloud(points, colors=cloud.colors), geom_name="cloud")
     if extrinsics is not None:
         if intrinsics is None or image_sizes is None:
             raise ValueError("frusta need intrinsics and image_sizes with the extrinsics")
@@ -196,7 +204,8 @@ def write_glb(
         segments = frustum_segments(extrinsics, intrinsics, image_sizes, frustum_size)
         for i, lines in enumerate(segments):
             entities = [trimesh.path.entities.Line([2 * k, 2 * k + 1]) for k in range(len(lines))]
-            path3d = trimesh.path.Path3D(entities=entities, vertices=lines.reshape(-1, 3))
+            vertices = lines.reshape(-1, 3) @ OPENCV_TO_GLTF.T
+            path3d = trimesh.path.Path3D(entities=entities, vertices=vertices)
             path3d.colors = np.tile(_camera_color(i, len(segments)), (len(entities), 1))
             scene.add_geometry(path3d, geom_name=f"camera_{i:03d}")
     return write_bytes_atomic(Path(path), scene.export(file_type="glb"))
@@ -217,11 +226,15 @@ def splat(
     size: tuple[int, int] = (360, 480),
     background: int = 255,
     radius: int = 1,
-) -> np.ndarray:
-    """Render the cloud from a virtual camera fitted to it: ``(H, W, 3)`` uint8 RGB.
+    fit: bool = False,
+    include: np.ndarray | None = None,
+):
+    """Render the cloud from a virtual camera fitted to it: ``(H, W, 3)`` uint8 RGB (and with
+    ``fit`` the projection used, ``(center, focal)``, to draw more into the picture).
 
     A z-buffered point splat in numpy: points are drawn far to near as squares of side
-    ``2 * radius - 1`` pixels, so the nearest wins. The focal length fits 96 % of the points.
+    ``2 * radius - 1`` pixels, so the nearest wins. The focal length fits 96 % of the points
+    and every point of ``include (N, 3)`` in front of the camera (e.g. the frusta).
     """
     height, width = size
     camera = cloud.points.astype(np.float64) @ extrinsics[:3, :3].T + extrinsics[:3, 3]
@@ -229,9 +242,15 @@ def splat(
     camera, colors = camera[front], cloud.colors[front]
     image = np.full((height, width, 3), background, np.uint8)
     if not len(camera):
-        return image
+        return (image, (np.zeros(2), 1.0)) if fit else image
     xy = camera[:, :2] / camera[:, 2:]
     low, high = np.percentile(xy, [2, 98], axis=0)
+    if include is not None:
+        extra = include.astype(np.float64) @ extrinsics[:3, :3].T + extrinsics[:3, 3]
+        extra = extra[extra[:, 2] > 1e-6]
+        if len(extra):
+            extra_xy = extra[:, :2] / extra[:, 2:]
+            low, high = np.minimum(low, extra_xy.min(0)), np.maximum(high, extra_xy.max(0))
     center = (low + high) / 2
     focal = 0.92 * min(width / max(high[0] - low[0], 1e-9), height / max(high[1] - low[1], 1e-9))
     u = np.round((xy[:, 0] - center[0]) * focal + width / 2).astype(np.int64)
@@ -244,7 +263,7 @@ def splat(
             inside = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
             # Fancy assignment keeps the last write per pixel: the nearest point.
             image[vv[inside], uu[inside]] = colors[inside]
-    return image
+    return (image, (center, focal)) if fit else image
 
 
 def preview_views(
@@ -277,21 +296,50 @@ def preview_views(
     ]
 
 
+def _draw_frusta(panel: np.ndarray, view: np.ndarray, fit: tuple, segments: np.ndarray) -> None:
+    """Draw frustum ``segments (S, 8, 2, 3)`` into ``panel`` with the projection ``fit`` that
+    :func:`splat` used for ``view``."""
+    center, focal = fit
+    height, width = panel.shape[:2]
+    for i, lines in enumerate(segments):
+        camera = lines.reshape(-1, 3) @ view[:3, :3].T + view[:3, 3]
+        if (camera[:, 2] <= 1e-6).any():
+            continue  # behind the virtual camera: not drawn rather than drawn wrong
+        uv = (camera[:, :2] / camera[:, 2:] - center) * focal + (width / 2, height / 2)
+        color = tuple(int(c) for c in _camera_color(i, len(segments))[:3])
+        for a, b in uv.reshape(-1, 2, 2).round().astype(int):
+            cv2.line(panel, tuple(a), tuple(b), color, 1, cv2.LINE_AA)
+
+
 def render_preview(
     cloud: PointCloud,
     path: str | Path,
     extrinsics: Tensor | None = None,
     size: tuple[int, int] = (360, 480),
+    intrinsics: Tensor | None = None,
+    image_sizes: list[tuple[int, int]] | None = None,
 ) -> Path:
-    """A PNG of the cloud from two virtual cameras side by side (see :func:`preview_views`)."""
+    """A PNG of the cloud from two virtual cameras side by side (see :func:`preview_views`),
+    each under a title band, with the cameras' frusta when their intrinsics and image sizes
+    are given."""
+    segments = None
+    if extrinsics is not None and intrinsics is not None and image_sizes is not None:
+        low, high = np.percentile(cloud.points, [2, 98], axis=0)
+        depth = 0.05 * float(np.linalg.norm(high - low)) or 0.1
+        segments = frustum_segments(extrinsics, intrinsics, image_sizes, depth)
     panels = []
     for title, view in preview_views(cloud, extrinsics):
-        panel = splat(cloud, view, size, radius=2 if len(cloud) < 200_000 else 1)
+        include = None if segments is None else segments.reshape(-1, 3)
+        radius = 2 if len(cloud) < 200_000 else 1
+        panel, fit = splat(cloud, view, size, radius=radius, fit=True, include=include)
+        if segments is not None:
+            _draw_frusta(panel, view, fit, segments)
+        band = np.full((30, size[1], 3), 245, np.uint8)
         cv2.putText(
-            panel, title, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (40, 40, 40), 1, cv2.LINE_AA
+            band, title, (10, 21), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (40, 40, 40), 1, cv2.LINE_AA
         )
-        panels.append(panel)
-    separator = np.full((size[0], 4, 3), 200, np.uint8)
+        panels.append(np.concatenate([band, panel], axis=0))
+    separator = np.full((panels[0].shape[0], 4, 3), 200, np.uint8)
     image = np.concatenate([panels[0], separator, panels[1]], axis=1)
     ok, data = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
     if not ok:
@@ -323,5 +371,11 @@ def export_cloud(
     return {
         "ply": write_ply(cloud, out / f"{stem}.ply"),
         "glb": write_glb(cloud, out / f"{stem}.glb", extrinsics, intrinsics, image_sizes),
-        "preview": render_preview(cloud, out / f"{stem}_preview.png", extrinsics),
+        "preview": render_preview(
+            cloud,
+            out / f"{stem}_preview.png",
+            extrinsics,
+            intrinsics=intrinsics,
+            image_sizes=image_sizes,
+        ),  # fmt: skip
     }
