@@ -306,3 +306,19 @@ def test_predict_warns_outside_the_trained_aspects():
         aspect_warning(cfg, views(84, 112)) is None and aspect_warning(cfg, views(56, 112)) is None
     )
     assert "aspect (height / width) 1.50 is outside" in aspect_warning(cfg, views(168, 112))
+
+
+def test_contact_sheet_shows_each_panel_with_its_scale(tmp_path):
+    """image | depth (colour bar in units) | confidence | error vs ground truth: four panels,
+    each drawn (not blank); without confidence and truth only two."""
+    from mvdepth.export.predict import contact_sheet
+
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (42, 56, 3), dtype=np.uint8)
+    depth = np.linspace(1, 3, 42 * 56, dtype=np.float32).reshape(42, 56)
+    truth = depth + 0.1
+    full = cv2.imread(str(contact_sheet(tmp_path / "a.png", image, depth, depth, truth, "m")))
+    small = cv2.imread(str(contact_sheet(tmp_path / "b.png", image, depth)))
+    assert full.shape[1] > 1.8 * small.shape[1]
+    colourful = lambda im: ((im.max(-1).astype(int) - im.min(-1)) > 60).mean()  # noqa: E731
+    assert colourful(full) > 0.15 and colourful(small) > 0.15

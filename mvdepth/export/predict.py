@@ -205,16 +205,67 @@ def colorize_depth(depth: np.ndarray) -> np.ndarray:
     return colored[..., ::-1]
 
 
+def contact_sheet(
+    path: str | Path,
+    image: np.ndarray,
+    depth: np.ndarray,
+    confidence: np.ndarray | None = None,
+    target: np.ndarray | None = None,
+    units: str = "camera units",
+    title: str = "",
+) -> Path:
+    """One view at a glance, a PNG: the image | the depth with a colour bar in ``units`` |
+    the confidence | and, with a ``target`` depth, the absolute error where the target is
+    valid (same colour scale as the depth's units). Arrays are ``(H, W)`` (image ``(H, W, 3)``
+    uint8); non-finite or non-positive depth is blank."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    valid = np.isfinite(depth) & (depth > 0)
+    panels = [("image", image, None, None)]
+    shown = np.where(valid, depth, np.nan)
+    low, high = np.nanpercentile(shown, [2, 98]) if valid.any() else (0.0, 1.0)
+    panels.append((f"depth ({units})", shown, "turbo_r", (low, high)))
+    if confidence is not None:
+        panels.append(("confidence", confidence, "viridis", None))
+    if target is not None:
+        known = np.isfinite(target) & (target > 0) & valid
+        error = np.where(known, np.abs(depth - target), np.nan)
+        top = float(np.nanpercentile(error, 98)) if known.any() else 1.0
+        panels.append((f"|depth - truth| ({units})", error, "magma", (0.0, top)))
+    height, width = depth.shape
+    fig = Figure(figsize=(3.2 * len(panels), 3.2 * height / width + 0.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    for ax, (name, values, cmap, limits) in zip(fig.subplots(1, len(panels)), panels, strict=True):
+        if cmap is None:
+            ax.imshow(values)
+        else:
+            shown_image = ax.imshow(
+                values, cmap=cmap, vmin=limits and limits[0], vmax=limits and limits[1]
+            )
+            fig.colorbar(shown_image, ax=ax, fraction=0.046, pad=0.02)
+        ax.set_title(name, fontsize=9)
+        ax.set_axis_off()
+    if title:
+        fig.suptitle(title, fontsize=10)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    return path
+
+
 def write_prediction(
     prediction: Prediction,
     out: str | Path,
     *,
     confidence_percentile: float | None = 30.0,
     voxel_size: float | None = None,
+    sheets: bool = True,
 ) -> dict[str, Path]:
     """``out/depth/<name>.npy`` (float32, input units) and ``.png`` (colourised),
-    ``out/confidence/<name>.npy``, and ``out/cloud.{ply,glb}`` + ``out/cloud_preview.png``
-    (points below the ``confidence_percentile`` of their confidences dropped)."""
+    ``out/confidence/<name>.npy``, ``out/sheets/<name>.png`` (:func:`contact_sheet`, unless
+    ``sheets`` is false), and ``out/cloud.{ply,glb}`` + ``out/cloud_preview.png`` (points below
+    the ``confidence_percentile`` of their confidences dropped)."""
     out = Path(out)
     for name, depth, confidence in tqdm(
         list(zip(prediction.names, prediction.depth, prediction.confidence, strict=True)),
@@ -228,6 +279,9 @@ def write_prediction(
             path.parent.mkdir(parents=True, exist_ok=True)
             np.save(path, array)
         cv2.imwrite(str(out / "depth" / f"{stem}.png"), colorize_depth(depth)[..., ::-1])
+        if sheets:
+            view = prediction.views[prediction.names.index(name)]
+            contact_sheet(out / "sheets" / f"{stem}.png", view.image, depth, confidence, title=name)
     views = prediction.views
     clouds = []
     # Views may differ in size: unproject each at its own resolution, then merge.
