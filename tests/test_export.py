@@ -206,8 +206,22 @@ def test_bad_inputs(posed_scene, tiny_run, tmp_path):
         load_posed_views(root / "sparse", images)
     (images / "extra.png").unlink()
     (images / "view_2.png").unlink()
-    with pytest.raises(PredictInputError, match="have no image.*view_2.png"):
-        load_posed_views(root / "sparse", images)
+    # A subset of the cameras' images is fine (a few photos of a large model).
+    assert [v.name for v in load_posed_views(root / "sparse", images)] == [
+        "view_0.png",
+        "view_1.png",
+    ]
+    # A list file: names as the camera file has them, relative to the list's folder.
+    listing = root / "images" / "chosen.txt"
+    listing.write_text("# two of three\nview_2.png\n\nview_0.png\n")
+    assert [v.name for v in load_posed_views(root / "sparse", listing)] == [
+        "view_0.png",
+        "view_2.png",
+    ]
+    listing.write_text("view_0.png\nview_9.png\n")
+    with pytest.raises(PredictInputError, match="listed in .* are not under.*view_9.png"):
+        load_posed_views(root / "sparse", listing)
+    listing.unlink()
     small = cv2.resize(cv2.imread(str(root / "images" / "view_0.png")), (56, 42))
     cv2.imwrite(str(images / "view_2.png"), small)
     with pytest.raises(PredictInputError, match="view_2.png is 56x42 but its camera"):
@@ -322,3 +336,55 @@ def test_contact_sheet_shows_each_panel_with_its_scale(tmp_path):
     assert full.shape[1] > 1.8 * small.shape[1]
     colourful = lambda im: ((im.max(-1).astype(int) - im.min(-1)) > 60).mean()  # noqa: E731
     assert colourful(full) > 0.15 and colourful(small) > 0.15
+
+
+class GroupOracle(torch.nn.Module):
+    """The true depth for any group of views: it finds which views it was given (by their
+    pixels) and undoes that group's own normalisation."""
+
+    def __init__(self, scene, views, size):
+        super().__init__()
+        self.scene, self.views, self.size, self.calls = scene, views, size, []
+        self.pixels = torch.stack([self._pixels(v.image) for v in views])
+
+    def _pixels(self, image):
+        small = cv2.resize(image, self.size[::-1], interpolation=cv2.INTER_AREA)
+        return torch.from_numpy(small).float().div(255).permute(2, 0, 1)
+
+    def forward(self, images, extrinsics, intrinsics):
+        which = [int((self.pixels - x).abs().mean((1, 2, 3)).argmin()) for x in images[0]]
+        self.calls.append(which)
+        world = torch.from_numpy(np.stack([self.views[i].extrinsics for i in which]))
+        scale = float(1 / normalize_scene(world).scale)
+        cameras = denormalize_extrinsics(extrinsics[0].double(), world[0], scale)
+        depth = [
+            self.scene.render(e.numpy(), k.double().numpy(), tuple(images.shape[-2:]))[1]
+            for e, k in zip(cameras, intrinsics[0], strict=True)
+        ]
+        depth = torch.from_numpy(np.stack(depth))[None] / scale
+        return {"depth": depth, "depth_conf": torch.ones_like(depth)}
+
+
+def test_views_are_predicted_in_groups_of_nearby_cameras_and_fused(posed_scene):
+    from mvdepth.export.predict import PosedView, view_groups
+
+    root, dataset, _, _ = posed_scene
+    views = load_posed_views(root / "sparse", root / "images")
+    size = target_shape(SIZE[0] / SIZE[1], 56)
+    oracle = GroupOracle(dataset.scene(0), views, size)
+    together = predict_depth(oracle, views, width=56)
+    grouped = predict_depth(oracle, views, width=56, max_views=2)
+    assert len(oracle.calls) == 1 + 2 and all(len(c) == 2 for c in oracle.calls[1:])
+    assert set().union(*map(set, oracle.calls[1:])) == {0, 1, 2}
+    for a, b in zip(together.depth, grouped.depth, strict=True):
+        valid = np.isfinite(a) & (a > 0)
+        np.testing.assert_allclose(b[valid], a[valid], rtol=1e-4)
+    # Groups are each first uncovered view with its nearest cameras (centres on a line here).
+    line = [
+        PosedView(f"{i}", np.zeros((4, 4, 3), np.uint8), np.eye(4), np.eye(3)) for i in range(6)
+    ]
+    for i, view in enumerate(line):
+        view.extrinsics[0, 3] = -float(i) if i < 3 else -float(10 + i)  # two clusters
+    groups = view_groups(line, 3)
+    assert groups[0] == [0, 1, 2] and sorted(set().union(*map(set, groups))) == list(range(6))
+    assert all(len(g) == 3 for g in groups) and [3, 4, 5] in [sorted(g) for g in groups]

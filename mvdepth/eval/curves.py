@@ -328,7 +328,8 @@ def plot_pe_curves(
 ) -> list[Path]:
     """One panel per validation dataset, one line per PE (mean over seeds of the EMA-smoothed
     curves over the faint raw means, ±1 std shaded when there are several seeds) and, for the
-    L1, a dashed line at the L1 of predicting the training mean depth; ``runs`` are
+    L1, a dashed line at the L1 of predicting the training mean depth (the axis then ends at
+    1.6 times it, so one diverging seed does not squash the others); ``runs`` are
     :class:`Run` objects or paths for :func:`load_runs`. Writes and returns ``out.png``
     (150 dpi) and ``out.pdf``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -359,6 +360,9 @@ def plot_pe_curves(
         if floor is not None:
             ax.axhline(floor, color="0.4", linestyle="--", linewidth=1.0)
             baseline_drawn = True
+            # A diverging seed would squash every curve: the axis ends at 1.6x the floor (a
+            # curve beyond it runs off the top, visibly).
+            ax.set_ylim(0, 1.6 * floor)
         ax.set(title=name, xlabel="iteration")
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         ax.grid(alpha=0.3)

@@ -40,7 +40,10 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("model", type=Path, help="run directory, checkpoint or model.safetensors")
     parser.add_argument("overrides", nargs="*", help="config changes, e.g. pe=none")
-    parser.add_argument("--images", type=Path, required=True, help="folder of the images")
+    parser.add_argument(
+        "--images", type=Path, required=True,
+        help="folder of the images, or a list file of image names (a subset of the cameras')",
+    )  # fmt: skip
     parser.add_argument(
         "--cameras", type=Path, required=True,
         help="COLMAP sparse model folder, nerfstudio transforms.json or mvdepth camera JSON",
@@ -52,6 +55,11 @@ def main(argv: list[str] | None = None) -> None:
         help="drop cloud points below this percentile of confidence (0 keeps all)",
     )  # fmt: skip
     parser.add_argument("--voxel-size", type=float, help="voxel down-sampling, in camera units")
+    parser.add_argument(
+        "--max-views", type=int,
+        help="views per forward (default: the most the run trained with, data.views); more "
+        "views are predicted in groups of nearby cameras and fused",
+    )  # fmt: skip
     parser.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda if available)")
     args = parser.parse_intermixed_args(argv)
     # Every argument is checked before the model is loaded or anything is computed.
@@ -63,6 +71,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--voxel-size must be > 0, got {args.voxel_size}")
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"--out {args.out} exists and is not a folder")
+    if args.max_views is not None and args.max_views < 2:
+        parser.error(f"--max-views must be >= 2, got {args.max_views}")
 
     from mvdepth.runs import load_model, model_file
 
@@ -78,12 +88,17 @@ def main(argv: list[str] | None = None) -> None:
             print(f"mvdepth-predict: warning: {message}", file=sys.stderr)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     model = model.to(device)
-    print(f"{len(views)} views from {args.images} with cameras {args.cameras}, width {width}")
+    max_views = args.max_views or int(cfg.data.views[1])
+    print(
+        f"{len(views)} views from {args.images} with cameras {args.cameras}, width {width}, "
+        f"at most {max_views} per forward"
+    )
     try:
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
             prediction = predict_depth(
-                model, views, width=width, centres=cfg.data.centres, device=device
-            )
+                model, views, width=width, centres=cfg.data.centres, max_views=max_views,
+                device=device,
+            )  # fmt: skip
         paths = write_prediction(
             prediction, args.out, confidence_percentile=args.confidence_percentile,
             voxel_size=args.voxel_size,
@@ -92,7 +107,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"mvdepth-predict: {error}") from None
     record = prediction_record(
         prediction, weights=weights, step=step, cfg=cfg, width=width, cameras=args.cameras,
-        images=args.images,
+        images=args.images, max_views=max_views,
     )  # fmt: skip
     write_text_atomic(args.out / "prediction.json", json.dumps(record, indent=2) + "\n")
     print(f"depth maps: {args.out}/depth/ (.npy float32 in camera units, .png), confidence:")

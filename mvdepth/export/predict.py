@@ -88,34 +88,46 @@ class PosedView:
 
 
 def load_posed_views(cameras: str | Path, images: str | Path) -> list[PosedView]:
-    """Pair every image file under ``images`` with its camera from ``cameras``.
+    """Pair each chosen image with its camera from ``cameras``.
 
-    Raises :class:`PredictInputError` naming the files for an image without a camera, a camera
-    without an image, or an image whose size is not its camera's.
+    ``images`` is a folder (every image file under it is used) or a list file (one image name
+    per line as the camera file names it, relative to the list file's folder; ``#`` comments
+    and blank lines skipped). The camera file may describe more images than are chosen (a few
+    photos of a large COLMAP model): those are left out. Raises :class:`PredictInputError`
+    naming the files for a chosen image without a camera, a listed image that is missing, or an
+    image whose size is not its camera's.
     """
     images = Path(images)
-    if not images.is_dir():
-        raise PredictInputError(f"images folder {images} does not exist")
+    if images.is_file():
+        root = images.parent
+        names = [
+            line.strip()
+            for line in images.read_text().splitlines()
+            if line.strip() and not line.strip().startswith("#")
+        ]
+        files = {name: root / name for name in names}
+        absent = [name for name, f in files.items() if not f.is_file()]
+        if absent:
+            raise PredictInputError(
+                f"{len(absent)} image(s) listed in {images} are not under {root}: {absent[:5]}"
+            )
+    elif images.is_dir():
+        files = {
+            f.relative_to(images).as_posix(): f
+            for f in sorted(images.rglob("*"))
+            if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file()
+        }
+    else:
+        raise PredictInputError(f"images {images} is neither a folder nor a list file")
     posed = {p.name: p for p in read_cameras(cameras)}
-    files = {
-        f.relative_to(images).as_posix(): f
-        for f in sorted(images.rglob("*"))
-        if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file()
-    }
     without_camera = sorted(set(files) - set(posed))
     if without_camera:
         raise PredictInputError(
             f"{len(without_camera)} image(s) in {images} have no camera in {cameras}: "
             f"{without_camera[:5]}"
         )
-    without_image = sorted(set(posed) - set(files))
-    if without_image:
-        raise PredictInputError(
-            f"{len(without_image)} camera(s) in {cameras} have no image in {images}: "
-            f"{without_image[:5]}"
-        )
     views = []
-    for name in sorted(posed):
+    for name in sorted(files):
         camera: PosedImage = posed[name]
         image = read_rgb(files[name])
         if image.shape[:2] != tuple(camera.size):
@@ -130,6 +142,39 @@ def load_posed_views(cameras: str | Path, images: str | Path) -> list[PosedView]
     if not views:
         raise PredictInputError(f"no images found in {images}")
     return views
+
+
+def view_groups(views: list[PosedView], max_views: int) -> list[list[int]]:
+    """Views grouped into forwards of at most ``max_views``: a greedy cover in which each group
+    is its first still-unpredicted view (its reference) and that view's nearest neighbours, by
+    camera-centre distance (over the median distance to the nearest other view) plus one minus
+    the cosine between viewing directions. Every view is in at least one group; a view in
+    several is fused over them (:func:`predict_depth`). One group when ``max_views`` covers all.
+    """
+    if max_views < 2 and len(views) > 1:
+        raise PredictInputError(
+            f"--max-views must be >= 2 to see more than one view, got {max_views}"
+        )
+    count = len(views)
+    if count <= max_views:
+        return [list(range(count))]
+    extrinsics = np.stack([v.extrinsics for v in views])
+    rotations = extrinsics[:, :3, :3]
+    centres = -np.einsum("sji,sj->si", rotations, extrinsics[:, :3, 3])
+    forward = rotations[:, 2]  # each camera's +z axis in the world
+    distance = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    nearest = np.sort(distance + np.diag(np.full(count, np.inf)), axis=1)[:, 0]
+    unit = max(float(np.median(nearest)), 1e-12)
+    cost = distance / unit + (1.0 - forward @ forward.T)
+    groups, covered = [], np.zeros(count, bool)
+    for anchor in range(count):
+        if covered[anchor]:
+            continue
+        others = [j for j in np.argsort(cost[anchor], kind="stable") if j != anchor]
+        group = [anchor, *others[: max_views - 1]]
+        covered[group] = True
+        groups.append([int(i) for i in group])
+    return groups
 
 
 @dataclass
@@ -150,14 +195,41 @@ def predict_depth(
     *,
     width: int,
     centres: str = "others",
+    max_views: int | None = None,
     device="cpu",
 ) -> Prediction:
-    """Run ``model`` on all ``views`` at once (see the module docstring); ``centres``: the
-    normalisation the model was trained with (its run's ``data.centres``)."""
+    """Depth for every view (see the module docstring), in forwards of at most ``max_views``
+    views (:func:`view_groups`; all at once when ``None``). A view predicted in several groups
+    gets the confidence-weighted mean of its depths (each already in the input's units) and
+    the mean of its confidences. ``centres``: the normalisation the model was trained with
+    (its run's ``data.centres``)."""
     if len(views) < 1:
         raise PredictInputError("predict_depth needs at least one view")
+    groups = view_groups(views, max_views or len(views))
     first = views[0].image.shape
     size = target_shape(first[0] / first[1], width)
+    sums: dict[int, list] = {}
+    for group in tqdm(groups, desc="forwards", unit="group", disable=len(groups) < 2):
+        depth, confidence = _predict_group(model, [views[i] for i in group], size, centres, device)
+        for k, i in enumerate(group):
+            weighted, weight, total = sums.get(i, (0.0, 0.0, 0.0))
+            sums[i] = (
+                weighted + depth[k] * confidence[k],
+                weight + confidence[k],
+                total + confidence[k],
+            )
+    depths, confidences = [], []
+    for i, view in enumerate(views):
+        weighted, weight, total = sums[i]
+        counts = sum(i in g for g in groups)
+        shape = view.image.shape[:2]
+        depths.append(_resize_map(weighted / weight, shape))
+        confidences.append(_resize_map(total / counts, shape))
+    return Prediction([v.name for v in views], depths, confidences, views)
+
+
+def _predict_group(model, views: list[PosedView], size, centres: str, device):
+    """``(depth, confidence)`` ``(S, h, w)`` of one forward, depth in the input's units."""
     resized = [
         resize(View(v.image, np.zeros(v.image.shape[:2], np.float32), v.intrinsics), size)
         for v in views
@@ -177,13 +249,7 @@ def predict_depth(
         images, normalized.extrinsics[None].float().to(device), intrinsics[None].float().to(device)
     )
     depth = out["depth"][0].float() / normalized.scale.float().to(device)
-    confidence = out["depth_conf"][0].float()
-    depths, confidences = [], []
-    for i, view in enumerate(views):
-        shape = view.image.shape[:2]
-        depths.append(_resize_map(depth[i], shape))
-        confidences.append(_resize_map(confidence[i], shape))
-    return Prediction([v.name for v in views], depths, confidences, views)
+    return depth, out["depth_conf"][0].float()
 
 
 def _resize_map(values: Tensor, shape: tuple[int, int]) -> np.ndarray:
@@ -315,15 +381,16 @@ def prediction_record(
     width: int,
     cameras: Path,
     images: Path,
+    max_views: int | None = None,
 ) -> dict:
     """What ``prediction.json`` says of a prediction: the weights file (and its step), the
-    model and PE, the input width and shape, the cameras file and images folder, and the views
-    in the order the model saw them."""
+    model and PE, the input width and shape, the cameras file and images (folder or list), the
+    views in the order the model saw them and the most views per forward."""
     first = prediction.views[0].image.shape
     return {
         "weights": str(Path(weights).resolve()), "step": step, "run": str(cfg.name),
         "pe": str(cfg.pe.name), "width": width,
         "input_size": list(target_shape(first[0] / first[1], width)),
         "cameras": str(Path(cameras).resolve()), "images": str(Path(images).resolve()),
-        "views": list(prediction.names),
+        "views": list(prediction.names), "max_views": max_views,
     }  # fmt: skip
