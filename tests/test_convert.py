@@ -100,8 +100,7 @@ def test_converted_model_matches_vggt_intermediates():
         torch.testing.assert_close(patches, debug["patch_tokens"], rtol=1e-5, atol=1e-5)
         grid = (images.shape[-2] // 14, images.shape[-1] // 14)
         ctx = PEContext("rope", head_dim=16, grid_size=grid, num_special_tokens=5)
-        plain = PEContext("none", head_dim=16, grid_size=grid, num_special_tokens=5)
-        layers = model.aggregator(images, ctx, plain)
+        layers = model.aggregator(images, {"frame": ctx, "global": ctx})
     for index, expected in enumerate(debug["tokens_list"]):
         torch.testing.assert_close(layers[index], expected, rtol=1e-5, atol=1e-5)
 

@@ -388,3 +388,80 @@ def test_views_are_predicted_in_groups_of_nearby_cameras_and_fused(posed_scene):
     groups = view_groups(line, 3)
     assert groups[0] == [0, 1, 2] and sorted(set().union(*map(set, groups))) == list(range(6))
     assert all(len(g) == 3 for g in groups) and [3, 4, 5] in [sorted(g) for g in groups]
+
+
+def colmap_points(root, item, world, per_view=40):
+    """points3D.txt and POINTS2D lines from the true depth: each view observes some of its own
+    pixels' surface points (COLMAP pixel convention: top-left centre at (0.5, 0.5))."""
+    from mvdepth.geometry import depth_to_world_points
+
+    points = depth_to_world_points(
+        item["depths"].double() * item["scale"], world, item["intrinsics"].double()
+    )
+    rng = np.random.default_rng(0)
+    lines, per_image, point_id = [], [], 1
+    for i in range(len(world)):
+        valid = np.argwhere(item["valid"][i].numpy())
+        chosen = valid[rng.choice(len(valid), per_view, replace=False)]
+        triples = []
+        for v, u in chosen:
+            x, y, z = points[i, v, u].tolist()
+            lines.append(f"{point_id} {x} {y} {z} 128 128 128 0.5 {i + 1} {len(triples) // 3}")
+            triples += [f"{u + 0.5}", f"{v + 0.5}", f"{point_id}"]
+            point_id += 1
+        per_image.append(" ".join(triples))
+    return lines, per_image
+
+
+def test_cameras_are_checked_against_the_colmap_points(posed_scene, tiny_run, tmp_path, capsys):
+    """With points3D: right cameras pass (all in front, ~0 px); quaternions written x, y, z, w
+    (a common mistake) stop the prediction with what is wrong and how to override."""
+    import shutil
+
+    from mvdepth.export.predict import check_colmap_cameras
+
+    root, _, item, world = posed_scene
+    model = tmp_path / "sparse"
+    shutil.copytree(root / "sparse", model)
+    points, per_image = colmap_points(root, item, world)
+    (model / "points3D.txt").write_text("# points\n" + "\n".join(points) + "\n")
+    image_lines = [
+        line for line in (root / "sparse" / "images.txt").read_text().splitlines()[1:] if line
+    ]
+    (model / "images.txt").write_text(
+        "# images\n" + "".join(f"{line}\n{per_image[i]}\n" for i, line in enumerate(image_lines))
+    )
+    views = load_posed_views(model, root / "images")
+    check = check_colmap_cameras(model, views)
+    assert check.count == 3 * 40 and check.in_front == 1.0 and check.reprojection_px < 0.05
+    assert check_colmap_cameras(root / "sparse", views) is None  # no points3D: no check here
+    # The same model with each quaternion written x, y, z, w.
+    swapped = []
+    for line in image_lines:
+        fields = line.split()
+        fields[1:5] = [*fields[2:5], fields[1]]
+        swapped.append(" ".join(fields))
+    (model / "images.txt").write_text(
+        "# images\n" + "".join(f"{line}\n{per_image[i]}\n" for i, line in enumerate(swapped))
+    )
+    bad = check_colmap_cameras(model, load_posed_views(model, root / "images"))
+    assert not bad.ok and "x, y, z, w" in bad.problem()
+    args = [str(tiny_run), "--images", str(root / "images"), "--cameras", str(model)]
+    with pytest.raises(SystemExit) as stopped:
+        predict_cli.main([*args, "--out", str(tmp_path / "a")])
+    assert "disagree with the model's own 3D points" in str(stopped.value.code)
+    assert "--skip-camera-check" in str(stopped.value.code) and not (tmp_path / "a").exists()
+    predict_cli.main([*args, "--out", str(tmp_path / "b"), "--skip-camera-check"])
+    assert (tmp_path / "b" / "prediction.json").is_file()
+
+
+def test_cameras_without_points_are_checked_against_the_fused_cloud(posed_scene):
+    from mvdepth.export.predict import cameras_facing_cloud
+
+    root, _, item, world = posed_scene
+    views = load_posed_views(root / "sparse", root / "images")
+    cloud = sample_cloud(item)
+    facing = cameras_facing_cloud(views, cloud.points)
+    assert (facing > 0.8).all()
+    views[1].extrinsics = np.diag([1.0, -1.0, -1.0, 1.0]) @ views[1].extrinsics  # turned around
+    assert cameras_facing_cloud(views, cloud.points)[1] < 0.2

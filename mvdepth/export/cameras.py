@@ -47,7 +47,7 @@ from __future__ import annotations
 import json
 import math
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import pairwise
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -232,6 +232,7 @@ class _ColmapImage:
     translation: tuple[float, float, float]
     camera_id: int
     name: str
+    points2d: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # x, y, point3D id
 
 
 def read_colmap(model_dir: str | Path) -> list[PosedImage]:
@@ -298,6 +299,123 @@ def read_colmap(model_dir: str | Path) -> list[PosedImage]:
             )
         )
     return _sorted_unique(posed, images_path)
+
+
+@dataclass(frozen=True)
+class Observations:
+    """COLMAP's triangulated points where its images see them: for observation ``n``, image
+    ``names[n]`` sees world point ``points[n]`` (``(N, 3)``) at pixel ``pixels[n]`` (``(N, 2)``,
+    mvdepth's integer-centred convention: COLMAP's ``xy - 0.5``)."""
+
+    names: list[str]
+    points: np.ndarray
+    pixels: np.ndarray
+
+
+def read_colmap_observations(model_dir: str | Path) -> Observations | None:
+    """The observations of a COLMAP model's ``points3D`` (``.bin`` with the binary model, else
+    ``.txt``), or ``None`` when the model has no points file (cameras-only exports)."""
+    model_dir = Path(model_dir)
+    binary = (model_dir / "images.bin").is_file() and (model_dir / "points3D.bin").is_file()
+    if binary:
+        images, points = (
+            _read_colmap_images_bin(model_dir / "images.bin"),
+            _read_colmap_points_bin(model_dir / "points3D.bin"),
+        )
+    elif (model_dir / "images.txt").is_file() and (model_dir / "points3D.txt").is_file():
+        images = _read_colmap_images_txt(model_dir / "images.txt")
+        points = _read_colmap_points_txt(model_dir / "points3D.txt")
+    else:
+        return None
+    names, xyz, pixels = [], [], []
+    for image in images:
+        for x, y, point_id in image.points2d:
+            point = points.get(int(point_id))
+            if point_id >= 0 and point is not None:
+                names.append(image.name)
+                xyz.append(point)
+                pixels.append((x - 0.5, y - 0.5))
+    return Observations(names, np.array(xyz).reshape(-1, 3), np.array(pixels).reshape(-1, 2))
+
+
+def _read_colmap_points_txt(path: Path) -> dict[int, np.ndarray]:
+    """``POINT3D_ID X Y Z R G B ERROR TRACK[]`` per line: ``{id: xyz}``."""
+    points = {}
+    for line_number, line in enumerate(_read_text(path).splitlines(), start=1):
+        fields = line.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        where = f"{path}:{line_number}"
+        if len(fields) < 8:
+            raise CameraFormatError(f"{where}: expected POINT3D_ID X Y Z R G B ERROR TRACK[]")
+        points[_parse(int, fields[0], where, "point id")] = np.array(
+            [_parse(float, v, where, "coordinate") for v in fields[1:4]]
+        )
+    return points
+
+
+def _read_colmap_points_bin(path: Path) -> dict[int, np.ndarray]:
+    """uint64 count, then per point: uint64 id, float64 xyz[3], uint8 rgb[3], float64 error,
+    uint64 track length, track x (uint32 image id, uint32 point2D index)."""
+    reader = _BinaryReader(path)
+    points = {}
+    for _ in range(reader.read("<Q")[0]):
+        point_id, x, y, z, _r, _g, _b, _error, length = reader.read("<Q3d3BdQ")
+        reader.block(length * struct.calcsize("<II"), f"point {point_id}")
+        points[point_id] = np.array([x, y, z])
+    return points
+
+
+@dataclass(frozen=True)
+class CameraCheck:
+    """How well cameras agree with points they observed: ``in_front`` the fraction of
+    observations in front of their camera, ``reprojection_px`` the median distance between the
+    projected point and its observed pixel, over ``count`` observations."""
+
+    in_front: float
+    reprojection_px: float
+    count: int
+
+    MIN_IN_FRONT = 0.9
+    MAX_REPROJECTION_PX = 4.0
+
+    @property
+    def ok(self) -> bool:
+        return (
+            self.in_front >= self.MIN_IN_FRONT and self.reprojection_px <= self.MAX_REPROJECTION_PX
+        )
+
+    def problem(self) -> str:
+        """What is wrong, for an error message (empty when :attr:`ok`)."""
+        if self.ok:
+            return ""
+        return (
+            f"the cameras disagree with the model's own 3D points: {self.in_front:.0%} of "
+            f"{self.count:,} observations are in front of their camera (a good model: ~100 %) and "
+            f"the median reprojection error is {self.reprojection_px:.1f} px (a good model: about "
+            "1). Quaternions written x, y, z, w instead of COLMAP's w, x, y, z, camera-to-world "
+            "poses where world-to-camera belong, or images scaled after calibration do this"
+        )
+
+
+def check_cameras(posed: list[PosedImage], observations: Observations) -> CameraCheck | None:
+    """Project every observation of the images in ``posed`` with their cameras (``None`` when
+    none of them has one)."""
+    cameras = {p.name: p for p in posed}
+    keep = [i for i, name in enumerate(observations.names) if name in cameras]
+    if not keep:
+        return None
+    extrinsics = np.stack([cameras[observations.names[i]].extrinsics for i in keep])
+    intrinsics = np.stack([cameras[observations.names[i]].intrinsics for i in keep])
+    local = np.einsum("nij,nj->ni", extrinsics[:, :3, :3], observations.points[keep])
+    local += extrinsics[:, :3, 3]
+    front = local[:, 2] > 0
+    projected = np.einsum("nij,nj->ni", intrinsics, local)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = projected[:, :2] / projected[:, 2:]
+    error = np.linalg.norm(uv - observations.pixels[keep], axis=-1)
+    error = np.where(front, error, np.inf)  # a point behind its camera is not seen at all
+    return CameraCheck(float(front.mean()), float(np.median(error)), len(keep))
 
 
 def _missing_colmap_model_message(model_dir: Path) -> str:
@@ -392,10 +510,16 @@ def _read_colmap_images_txt(path: Path) -> list[_ColmapImage]:
         where = f"{path}: image {image_id} ({fields[9]!r})"
         pose = [_parse(float, value, where, "pose value") for value in fields[1:8]]
         camera_id = _parse(int, fields[8], where, "camera id")
+        points = next(lines, (line_number + 1, ""))[1].split()
+        if len(points) % 3:
+            raise CameraFormatError(f"{where}: its POINTS2D line is not X Y POINT3D_ID triples")
+        points2d = np.array([_parse(float, v, where, "POINTS2D value") for v in points])
         images.append(
-            _ColmapImage(image_id, tuple(pose[:4]), tuple(pose[4:]), camera_id, fields[9])
-        )
-        next(lines, None)  # POINTS2D: not needed.
+            _ColmapImage(
+                image_id, tuple(pose[:4]), tuple(pose[4:]), camera_id, fields[9],
+                points2d.reshape(-1, 3),
+            )
+        )  # fmt: skip
     return images
 
 
@@ -425,8 +549,13 @@ def _read_colmap_images_bin(path: Path) -> list[_ColmapImage]:
         image_id, qw, qx, qy, qz, tx, ty, tz, camera_id = reader.read("<I7dI")
         name = reader.read_name(f"image {image_id}")
         num_points = reader.read("<Q")[0]
-        reader.skip(num_points * struct.calcsize("<ddQ"), f"image {image_id} ({name!r})")
-        images.append(_ColmapImage(image_id, (qw, qx, qy, qz), (tx, ty, tz), camera_id, name))
+        raw = reader.block(num_points * struct.calcsize("<ddQ"), f"image {image_id} ({name!r})")
+        table = np.frombuffer(raw, dtype=[("x", "<f8"), ("y", "<f8"), ("id", "<u8")])
+        ids = np.where(table["id"] == np.iinfo(np.uint64).max, -1, table["id"].astype(np.int64))
+        points2d = np.stack([table["x"], table["y"], ids.astype(np.float64)], axis=-1)
+        images.append(
+            _ColmapImage(image_id, (qw, qx, qy, qz), (tx, ty, tz), camera_id, name, points2d)
+        )
     return images
 
 
@@ -473,10 +602,11 @@ class _BinaryReader:
         except UnicodeDecodeError as error:
             raise CameraFormatError(f"{self.path}: {what}: name is not UTF-8 {raw!r}") from error
 
-    def skip(self, size: int, what: str) -> None:
+    def block(self, size: int, what: str) -> bytes:
         if self.offset + size > len(self.data):
-            raise CameraFormatError(f"{self.path}: {what}: file is truncated in its 2D points")
+            raise CameraFormatError(f"{self.path}: {what}: file is truncated in its points")
         self.offset += size
+        return self.data[self.offset - size : self.offset]
 
 
 # --- nerfstudio ----------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from mvdepth.export.cameras import CameraFormatError
@@ -23,6 +24,8 @@ from mvdepth.export.pointcloud import EmptyCloudError
 from mvdepth.export.predict import (
     PredictInputError,
     aspect_warning,
+    cameras_facing_cloud,
+    check_colmap_cameras,
     input_width,
     load_posed_views,
     predict_depth,
@@ -30,6 +33,13 @@ from mvdepth.export.predict import (
     write_prediction,
 )
 from mvdepth.utils.io import write_text_atomic
+
+
+def trimesh_points(path: Path) -> np.ndarray:
+    """The vertices of a written PLY (the cloud as exported, after filtering)."""
+    import trimesh
+
+    return np.asarray(trimesh.load(path).vertices)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -60,6 +70,10 @@ def main(argv: list[str] | None = None) -> None:
         help="views per forward (default: the most the run trained with, data.views); more "
         "views are predicted in groups of nearby cameras and fused",
     )  # fmt: skip
+    parser.add_argument(
+        "--skip-camera-check", action="store_true",
+        help="predict even when the cameras disagree with the COLMAP model's 3D points",
+    )  # fmt: skip
     parser.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda if available)")
     args = parser.parse_intermixed_args(argv)
     # Every argument is checked before the model is loaded or anything is computed.
@@ -86,6 +100,20 @@ def main(argv: list[str] | None = None) -> None:
     for message in (warning, aspect_warning(cfg, views)):
         if message:
             print(f"mvdepth-predict: warning: {message}", file=sys.stderr)
+    try:
+        check = check_colmap_cameras(args.cameras, views)
+    except CameraFormatError as error:
+        raise SystemExit(f"mvdepth-predict: {error}") from None
+    if check is not None:
+        if not check.ok and not args.skip_camera_check:
+            raise SystemExit(
+                f"mvdepth-predict: {args.cameras}: {check.problem()}. Fix the model, or "
+                "--skip-camera-check to predict anyway"
+            )
+        print(
+            f"cameras vs {check.count:,} COLMAP observations: {check.in_front:.0%} in front, "
+            f"median reprojection error {check.reprojection_px:.2f} px"
+        )
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     model = model.to(device)
     max_views = args.max_views or int(cfg.data.views[1])
@@ -105,6 +133,16 @@ def main(argv: list[str] | None = None) -> None:
         )  # fmt: skip
     except (PredictInputError, EmptyCloudError) as error:
         raise SystemExit(f"mvdepth-predict: {error}") from None
+    facing = cameras_facing_cloud(views, trimesh_points(paths["ply"]))
+    if check is None and len(views) > 1 and facing.min() < 0.5:
+        worst = views[int(facing.argmin())].name
+        print(
+            f"mvdepth-predict: warning: camera {worst} sees only {facing.min():.0%} of the fused "
+            "cloud in front of it (the others: "
+            f"{np.median(facing):.0%}): its pose may be wrong (a flipped rotation or an "
+            "inverted pose)",
+            file=sys.stderr,
+        )
     record = prediction_record(
         prediction, weights=weights, step=step, cfg=cfg, width=width, cameras=args.cameras,
         images=args.images, max_views=max_views,

@@ -26,7 +26,13 @@ from tqdm.auto import tqdm
 
 from mvdepth.data.readers import read_rgb
 from mvdepth.data.transforms import View, resize, target_shape
-from mvdepth.export.cameras import PosedImage, read_cameras
+from mvdepth.export.cameras import (
+    CameraCheck,
+    PosedImage,
+    check_cameras,
+    read_cameras,
+    read_colmap_observations,
+)
 from mvdepth.export.pointcloud import (
     cloud_from_depth,
     export_cloud,
@@ -142,6 +148,28 @@ def load_posed_views(cameras: str | Path, images: str | Path) -> list[PosedView]
     if not views:
         raise PredictInputError(f"no images found in {images}")
     return views
+
+
+def check_colmap_cameras(cameras: str | Path, views: list[PosedView]) -> CameraCheck | None:
+    """The chosen views' cameras against the COLMAP model's own 3D points (the fraction of
+    their observations in front and the median reprojection error, :class:`CameraCheck`);
+    ``None`` for other camera files or a model without ``points3D``."""
+    folder = Path(cameras)
+    folder = folder if folder.is_dir() else folder.parent
+    observations = read_colmap_observations(folder)
+    if observations is None:
+        return None
+    posed = [PosedImage(v.name, v.extrinsics, v.intrinsics, v.image.shape[:2]) for v in views]
+    return check_cameras(posed, observations)
+
+
+def cameras_facing_cloud(views: list[PosedView], points: np.ndarray) -> np.ndarray:
+    """Per view, the fraction of the fused cloud's ``points (N, 3)`` in front of its camera: a
+    check for cameras without 3D points of their own. Views of one scene see much of each
+    other's points in front of them; a camera whose rotation is wrong sees few."""
+    extrinsics = np.stack([v.extrinsics for v in views])
+    depth = np.einsum("sj,nj->sn", extrinsics[:, 2, :3], points) + extrinsics[:, 2, 3:4]
+    return (depth > 0).mean(axis=1)
 
 
 def view_groups(views: list[PosedView], max_views: int) -> list[list[int]]:
