@@ -465,3 +465,29 @@ def test_cameras_without_points_are_checked_against_the_fused_cloud(posed_scene)
     assert (facing > 0.8).all()
     views[1].extrinsics = np.diag([1.0, -1.0, -1.0, 1.0]) @ views[1].extrinsics  # turned around
     assert cameras_facing_cloud(views, cloud.points)[1] < 0.2
+
+
+def test_colmap_out_round_trips(posed_scene, tiny_run, tmp_path):
+    """--colmap-out: the cloud and cameras as a COLMAP text model; read back by mvdepth's
+    reader (the same cameras) and by pycolmap (the maintained reader: points and images)."""
+    import pycolmap
+
+    from mvdepth.export.cameras import read_colmap
+
+    root = posed_scene[0]
+    colmap = tmp_path / "colmap"
+    predict_cli.main([
+        str(tiny_run), "--images", str(root / "images"), "--cameras", str(root / "sparse"),
+        "--out", str(tmp_path / "pred"), "--colmap-out", str(colmap),
+    ])  # fmt: skip
+    original = {p.name: p for p in read_colmap(root / "sparse")}
+    back = read_colmap(colmap)
+    assert [p.name for p in back] == sorted(original)
+    for image in back:
+        np.testing.assert_allclose(image.extrinsics, original[image.name].extrinsics, atol=1e-9)
+        np.testing.assert_allclose(image.intrinsics, original[image.name].intrinsics, atol=1e-9)
+    reconstruction = pycolmap.Reconstruction(str(colmap))
+    ply = trimesh.load(tmp_path / "pred" / "cloud.ply").vertices
+    assert reconstruction.num_images() == 3 and reconstruction.num_points3D() == len(ply)
+    xyz = np.array([p.xyz for p in reconstruction.points3D.values()])
+    np.testing.assert_allclose(np.sort(xyz[:, 0]), np.sort(ply[:, 0]), atol=1e-5)

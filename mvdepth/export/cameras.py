@@ -57,18 +57,25 @@ import numpy as np
 from mvdepth.geometry.camera import ROTATION_TOLERANCE
 from mvdepth.geometry.conventions import (
     from_opengl_camera_to_world,
+    matrix_to_quaternion,
     pinhole,
     quaternion_to_matrix,
     rigid,
 )
+from mvdepth.utils.io import write_text_atomic
 
 __all__ = [
+    "CameraCheck",
     "CameraFormatError",
+    "Observations",
     "PosedImage",
+    "check_cameras",
     "read_cameras",
     "read_cameras_json",
     "read_colmap",
+    "read_colmap_observations",
     "read_nerfstudio",
+    "write_colmap_text",
 ]
 
 # COLMAP and nerfstudio both put the centre of the top-left pixel at (0.5, 0.5), mvdepth at
@@ -416,6 +423,43 @@ def check_cameras(posed: list[PosedImage], observations: Observations) -> Camera
     error = np.linalg.norm(uv - observations.pixels[keep], axis=-1)
     error = np.where(front, error, np.inf)  # a point behind its camera is not seen at all
     return CameraCheck(float(front.mean()), float(np.median(error)), len(keep))
+
+
+def write_colmap_text(
+    folder: str | Path,
+    posed: list[PosedImage],
+    points: np.ndarray,
+    colors: np.ndarray,
+) -> Path:
+    """A COLMAP text model (``cameras.txt``, ``images.txt``, ``points3D.txt``) of ``posed``
+    images and a coloured cloud ``points (N, 3)`` / ``colors (N, 3)`` uint8 in their world
+    frame: what Gaussian-splatting and MVS tools start from. One ``PINHOLE`` camera per image
+    (COLMAP's pixel convention: the principal point shifted by +0.5), poses as COLMAP's
+    world-to-camera ``(QW, QX, QY, QZ, TX, TY, TZ)``, points without tracks (they come from
+    predicted depth, not from matched features). Files are written atomically."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    cameras = ["# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[] (fx fy cx cy)"]
+    images = ["# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "# POINTS2D[] (none)"]
+    for i, image in enumerate(posed, start=1):
+        k = image.intrinsics.tolist()
+        height, width = image.size
+        params = (k[0][0], k[1][1], k[0][2] + 0.5, k[1][2] + 0.5)
+        cameras.append(f"{i} PINHOLE {width} {height} " + " ".join(map(repr, params)))
+        quaternion = matrix_to_quaternion(image.extrinsics[:3, :3])[0]
+        pose = " ".join(repr(float(v)) for v in (*quaternion, *image.extrinsics[:3, 3]))
+        images += [f"{i} {pose} {i} {image.name}", ""]
+    lines = ["# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] (none)"]
+    lines += [
+        f"{n} {x!r} {y!r} {z!r} {r} {g} {b} 0.0"
+        for n, ((x, y, z), (r, g, b)) in enumerate(
+            zip(points.astype(float).tolist(), colors.astype(int).tolist(), strict=True), start=1
+        )
+    ]
+    write_text_atomic(folder / "cameras.txt", "\n".join(cameras) + "\n")
+    write_text_atomic(folder / "images.txt", "\n".join(images) + "\n")
+    write_text_atomic(folder / "points3D.txt", "\n".join(lines) + "\n")
+    return folder
 
 
 def _missing_colmap_model_message(model_dir: Path) -> str:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mvdepth.export.cameras import CameraFormatError
+from mvdepth.export.cameras import CameraFormatError, PosedImage, write_colmap_text
 from mvdepth.export.pointcloud import EmptyCloudError
 from mvdepth.export.predict import (
     PredictInputError,
@@ -35,11 +35,12 @@ from mvdepth.export.predict import (
 from mvdepth.utils.io import write_text_atomic
 
 
-def trimesh_points(path: Path) -> np.ndarray:
-    """The vertices of a written PLY (the cloud as exported, after filtering)."""
+def ply_cloud(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The points and colours of a written PLY (the cloud as exported, after filtering)."""
     import trimesh
 
-    return np.asarray(trimesh.load(path).vertices)
+    cloud = trimesh.load(path)
+    return np.asarray(cloud.vertices), np.asarray(cloud.colors)[:, :3]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -69,6 +70,10 @@ def main(argv: list[str] | None = None) -> None:
         "--max-views", type=int,
         help="views per forward (default: the most the run trained with, data.views); more "
         "views are predicted in groups of nearby cameras and fused",
+    )  # fmt: skip
+    parser.add_argument(
+        "--colmap-out", type=Path,
+        help="also write the fused cloud and the cameras as a COLMAP text model in this folder",
     )  # fmt: skip
     parser.add_argument(
         "--skip-camera-check", action="store_true",
@@ -133,7 +138,12 @@ def main(argv: list[str] | None = None) -> None:
         )  # fmt: skip
     except (PredictInputError, EmptyCloudError) as error:
         raise SystemExit(f"mvdepth-predict: {error}") from None
-    facing = cameras_facing_cloud(views, trimesh_points(paths["ply"]))
+    cloud_points, cloud_colors = ply_cloud(paths["ply"])
+    if args.colmap_out is not None:
+        posed = [PosedImage(v.name, v.extrinsics, v.intrinsics, v.image.shape[:2]) for v in views]
+        write_colmap_text(args.colmap_out, posed, cloud_points, cloud_colors)
+        print(f"COLMAP model of the cloud: {args.colmap_out}/{{cameras,images,points3D}}.txt")
+    facing = cameras_facing_cloud(views, cloud_points)
     if check is None and len(views) > 1 and facing.min() < 0.5:
         worst = views[int(facing.argmin())].name
         print(
