@@ -65,3 +65,29 @@ def test_scene_checks_its_views_and_clouds_subsample():
     assert np.allclose(points[:, 2], 1.0)  # z-depth 1 in front of an identity camera
     with pytest.raises(ValueError, match="entries"):
         Scene("x", ["a", "b"], [image], [depth], np.eye(4)[None], np.eye(3)[None])
+
+
+def test_a_runs_sample_has_prediction_truth_and_sheets(tmp_path):
+    """--run: the prediction and the ground truth of one validation sample, same views and
+    cameras; --sheets writes one contact sheet per view with the error panel."""
+    import cv2
+    from omegaconf import OmegaConf
+
+    from mvdepth.config import compose
+    from mvdepth.export.viewer import run_sample_scenes, write_sheets
+    from mvdepth.runs import seeded_model
+    from mvdepth.utils.io import save_safetensors_atomic
+
+    cfg = compose([
+        "experiment=demo", "model.backbone.embed_dim=32", "model.aggregator.embed_dim=32",
+        "data.val.0.items=2", "data.val.0.image_size=[56,84]",
+    ])  # fmt: skip
+    save_safetensors_atomic(seeded_model(cfg).state_dict(), tmp_path / "model.safetensors")
+    (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    prediction, truth = run_sample_scenes(tmp_path, index=1)
+    assert (prediction.label, truth.label) == ("prediction", "ground truth")
+    assert prediction.names == truth.names and len(prediction.names) == 4
+    np.testing.assert_array_equal(prediction.extrinsics, truth.extrinsics)
+    assert prediction.confidences is not None and truth.confidences is None
+    sheets = write_sheets(prediction, truth, tmp_path / "sheets")
+    assert len(sheets) == 4 and cv2.imread(str(sheets[0])).shape[1] > 1000  # four panels

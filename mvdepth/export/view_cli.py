@@ -14,7 +14,7 @@ import argparse
 import time
 from pathlib import Path
 
-from mvdepth.export.viewer import MAX_POINTS_PER_VIEW, Viewer
+from mvdepth.export.viewer import MAX_POINTS_PER_VIEW, Viewer, write_sheets
 
 
 def load_scenes(args: argparse.Namespace) -> list:
@@ -48,6 +48,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default: loopback)")
     parser.add_argument("--port", type=int, default=8080, help="first port to try")
     parser.add_argument("--max-points", type=int, default=MAX_POINTS_PER_VIEW, help="per view")
+    parser.add_argument(
+        "--sheets", type=Path,
+        help="with --run: also write a contact sheet per view (image | depth | confidence | "
+        "error vs ground truth) into this folder",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     sources = [args.prediction is not None, args.run is not None, args.dataset is not None]
     if sum(sources) != 1:
@@ -56,6 +61,11 @@ def main(argv: list[str] | None = None) -> None:
         scenes = load_scenes(args)
     except (FileNotFoundError, ValueError) as error:
         raise SystemExit(f"mvdepth-view: {error}") from None
+    if args.sheets is not None:
+        if args.run is None:
+            parser.error("--sheets needs --run (a prediction with its ground truth)")
+        for path in write_sheets(scenes[0], scenes[1], args.sheets):
+            print(f"contact sheet: {path}")
     viewer = Viewer(scenes, host=args.host, port=args.port, max_points=args.max_points)
     print(f"mvdepth-view: open {viewer.url} in a browser (Ctrl-C stops)", flush=True)
     try:

@@ -119,6 +119,28 @@ def run_sample_scenes(run: str | Path, index: int = 0) -> list[Scene]:
     return [prediction, item_scene(item)]
 
 
+def write_sheets(prediction: Scene, truth: Scene, folder: str | Path) -> list[Path]:
+    """A contact sheet per view (:func:`mvdepth.export.predict.contact_sheet`): the image, the
+    predicted depth and confidence, and the error against ``truth`` (normalised units)."""
+    from mvdepth.export.predict import contact_sheet
+
+    paths = []
+    for i, name in enumerate(prediction.names):
+        confidence = None if prediction.confidences is None else prediction.confidences[i]
+        paths.append(
+            contact_sheet(
+                Path(folder) / f"{i:03d}.png",
+                prediction.images[i],
+                prediction.depths[i],
+                confidence,
+                truth.depths[i],
+                "normalised units",
+                f"view {name}",
+            )  # fmt: skip
+        )
+    return paths
+
+
 def dataset_scene(
     name: str,
     root: str | None = None,
