@@ -116,6 +116,66 @@ class RunDir:
 # --- checkpoints --------------------------------------------------------------------------------
 
 
+class RunLockedError(RuntimeError):
+    """Another live process writes this run directory."""
+
+
+class RunLock:
+    """An OS advisory lock (``flock``) on ``<run_dir>/.lock``, held for the life of the process
+    that trains into the run: the OS releases it on any exit, kill -9 included. The file names
+    its holder (PID, host); a second writer refuses at once with them. A lock file left by a
+    dead process holds no lock: it is taken over, and :attr:`stale` says whose it was.
+
+    Use as a context manager or call :meth:`acquire` / :meth:`release`.
+    """
+
+    def __init__(self, run_dir: str | Path):
+        self.path = Path(run_dir) / ".lock"
+        self.stale: str | None = None
+        self._file = None
+
+    def acquire(self) -> RunLock:
+        import fcntl
+        import os
+        import socket
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(self.path, "a+")  # noqa: SIM115 - held until release
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "an unknown process"
+            handle.close()
+            raise RunLockedError(
+                f"{self.path.parent} is being written by {holder} (lock {self.path}); wait for "
+                "it, stop it, or use another run_dir"
+            ) from None
+        handle.seek(0)
+        previous = handle.read().strip()
+        self.stale = previous or None  # the lock was free: whoever wrote this has exited
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"PID {os.getpid()} on host {socket.gethostname()}")
+        handle.flush()
+        self._file = handle
+        return self
+
+    def release(self) -> None:
+        """Clear the holder's name (a clean exit leaves no stale lock) and unlock."""
+        if self._file is not None:
+            self._file.seek(0)
+            self._file.truncate()
+            self._file.close()  # closing the descriptor releases the flock
+            self._file = None
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
 def save_checkpoint(
     state: dict, folder: str | Path, step: int, keep: int = 3, keep_every: int | None = None
 ) -> Path:

@@ -515,3 +515,39 @@ def test_runs_stored_before_a_key_existed_resume_and_load(tmp_path):
     old["data"]["centres"] = "all"
     with pytest.raises(ResumeMismatchError, match="data.centres: 'all' -> 'others'"):
         check_resume(old, requested, tmp_path / "checkpoint-00000010.pt")
+
+
+def test_one_writer_per_run_directory(tmp_path):
+    """A second writer refuses at once naming the holder's PID and host; the lock goes with
+    the holder's process (kill -9 included) and its leftover file is reported as stale."""
+    import signal
+    import socket
+    import time
+
+    from mvdepth.runs import RunLock, RunLockedError
+
+    holder = subprocess.Popen(
+        [sys.executable, "-c", (
+            "import time; from mvdepth.runs import RunLock; "
+            f"lock = RunLock({str(tmp_path)!r}).acquire(); "
+            "print('held', flush=True); time.sleep(60)"
+        )],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(
+            RunLockedError, match=rf"PID {holder.pid} on host {socket.gethostname()}"
+        ):
+            RunLock(tmp_path).acquire()
+        with pytest.raises(RunLockedError, match="being written by"):
+            Trainer(config(tmp_path, "train.steps=1"))
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    time.sleep(0.1)
+    lock = RunLock(tmp_path).acquire()
+    assert lock.stale == f"PID {holder.pid} on host {socket.gethostname()}"
+    lock.release()
+    with RunLock(tmp_path) as clean:  # a clean release leaves nothing stale
+        assert clean.stale is None

@@ -46,13 +46,13 @@ def usage() -> str:
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="train")
 def _train(cfg: DictConfig) -> None:
-    from mvdepth.runs import ResumeMismatchError
+    from mvdepth.runs import ResumeMismatchError, RunLockedError
     from mvdepth.train.trainer import train
 
     logging.getLogger("mvdepth").setLevel(logging.INFO)
     try:
         summary = train(cfg)
-    except ResumeMismatchError as error:  # a refusal, not a crash: the message says it all
+    except (ResumeMismatchError, RunLockedError) as error:  # refusals: the message says it all
         raise SystemExit(f"mvdepth-train: {error}") from None
     initial, final = summary.get("initial"), summary.get("final")
     if initial and final:

@@ -31,6 +31,7 @@ from mvdepth.data import DynamicBatchSampler, MixtureDataset, build_dataset, col
 from mvdepth.geometry import validate_cameras
 from mvdepth.runs import (
     RunDir,
+    RunLock,
     check_resume,
     drop_metrics_after,
     load_trainable_weights,
@@ -122,6 +123,19 @@ class Trainer:
         self.main = self.accelerator.is_main_process
         self.run_dir = RunDir(cfg.run_dir)
         self.checkpoints = self.run_dir.checkpoints
+        # One writer per run: a second trainer on this run_dir refuses before reading anything.
+        self.lock = RunLock(self.run_dir.root).acquire() if self.main else None
+        if self.lock is not None and self.lock.stale:
+            logger.warning("%s: took over the lock of %s, which is no longer running",
+                           self.run_dir.root, self.lock.stale)  # fmt: skip
+        try:
+            self._setup(cfg)
+        except BaseException:
+            self.close()  # a refused resume or a bad config leaves the run free
+            raise
+
+    def _setup(self, cfg: DictConfig) -> None:
+        train_cfg = cfg.train
         self.model = seeded_model(cfg).to(self.device)
         # Batches are checked on the CPU before they move (check_first_batch and train_step),
         # so the forward never waits for the GPU to validate cameras.
@@ -360,6 +374,19 @@ class Trainer:
     # --- the run ------------------------------------------------------------------------------
 
     def run(self) -> dict:
+        """Train to ``train.steps``, save the final weights; returns the summary. The run
+        directory's lock is released at the end, whatever happens."""
+        try:
+            return self._run()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Release the run directory (also done by the OS when the process exits)."""
+        if self.lock is not None:
+            self.lock.release()
+
+    def _run(self) -> dict:
         cfg = self.cfg.train
         total = int(cfg.steps)
         batches = self.batches()
