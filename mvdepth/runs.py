@@ -373,6 +373,23 @@ def load_trainable_weights(model: torch.nn.Module, weights: dict, source: str | 
         )
 
 
+def file_fingerprint(path: str | Path, block: int = 1 << 20) -> str:
+    """What identifies a weights file's content without reading gigabytes: its size, its
+    modification time and a SHA-256 of its first and last ``block`` bytes. Replacing the file
+    (a retrained run, copied weights) changes it."""
+    import hashlib
+
+    path = Path(path)
+    stat = path.stat()
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        digest.update(f.read(block))
+        if stat.st_size > block:
+            f.seek(max(block, stat.st_size - block))
+            digest.update(f.read(block))
+    return f"{stat.st_size}:{stat.st_mtime_ns}:{digest.hexdigest()[:16]}"
+
+
 def training_mean_depth(path: str | Path) -> float | None:
     """The mean depth of the training targets a model file saw (the constant predictor any
     model must beat): from a checkpoint's ``depth_stats``, for ``model.safetensors`` from its

@@ -2,6 +2,7 @@
 
 import json
 import math
+import shutil
 
 import pytest
 import torch
@@ -201,3 +202,30 @@ def test_ray_space_runs_evaluate_as_they_validated(tmp_path, pe):
         r for r in read_jsonl(tmp_path / "e2" / "results.jsonl") if r.get("units") == "normalised"
     )
     assert abs(changed["l1"] - row["l1"]) > 1e-8 * row["l1"]
+
+
+def test_eval_never_serves_numbers_of_replaced_weights(trained_run, tmp_path):
+    """The cache is keyed by the file's content: weights replaced in place are evaluated
+    afresh (different numbers), an unchanged file is not."""
+    from safetensors.torch import load_file, save_file
+
+    run_dir, _ = trained_run
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    weights = copy / "model.safetensors"
+    out = tmp_path / "eval"
+    first = [r for r in eval_cli_rows(weights, out) if r["units"] == "normalised"]
+    state = load_file(weights)
+    key = next(k for k in state if k.startswith("depth_head.") and k.endswith("weight"))
+    state[key] = state[key] * 1.5
+    save_file(state, weights)
+    second = [r for r in eval_cli_rows(weights, out) if r["units"] == "normalised"]
+    assert len(second) == 1 and second[0]["l1"] != first[0]["l1"]
+    again = [r for r in eval_cli_rows(weights, out) if r["units"] == "normalised"]
+    assert again == second and sum(1 for _ in open(out / "results.jsonl")) == 2 * 3
+
+
+def eval_cli_rows(weights, out):
+    from mvdepth.eval.evaluate import evaluate_checkpoints
+
+    return evaluate_checkpoints([weights], out, units=("normalised", "dataset"))

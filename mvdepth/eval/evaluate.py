@@ -49,16 +49,26 @@ def evaluate_checkpoints(
 ) -> list[dict]:
     """Evaluate each checkpoint on its run's validation sets; returns all result rows.
 
-    Rows already in ``out/results.jsonl`` for the same checkpoint and settings are not
-    recomputed (resume); the tables are rewritten at the end.
+    Rows already in ``out/results.jsonl`` for the same checkpoint file content
+    (:func:`mvdepth.runs.file_fingerprint`) and settings (alignment, depth cap, items, config
+    overrides) are not recomputed (resume); anything else is. The tables are rewritten at the
+    end from the rows of the files as they are now.
     """
-    from mvdepth.runs import load_model, training_mean_depth
+    from mvdepth.runs import file_fingerprint, load_model, training_mean_depth
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results = out / "results.jsonl"
     settings = _settings(alignment, max_depth, items, overrides)
-    previous = [r for r in read_jsonl(results) if r.get("settings") == settings]
+    fingerprints = {str(c): file_fingerprint(c) for c in checkpoints}
+    # A row counts only for the same settings and the same file content: replaced weights and
+    # changed overrides are evaluated afresh.
+    previous = [
+        r
+        for r in read_jsonl(results)
+        if r.get("settings") == settings
+        and r.get("fingerprint") == fingerprints.get(r.get("checkpoint"))
+    ]
     complete = {r["checkpoint"] for r in previous if r.get("complete")}
     done = {(r["checkpoint"], r["dataset"], r["units"]) for r in previous if "dataset" in r}
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -93,16 +103,21 @@ def evaluate_checkpoints(
                     "empty_samples": means[unit].empty,
                     **means[unit].means(),
                     "settings": settings,
+                    "fingerprint": fingerprints[key],
                 }  # fmt: skip
                 for unit in missing
             ]
             append_jsonl(results, rows)
-        append_jsonl(results, [{"checkpoint": key, "complete": True, "settings": settings}])
+        append_jsonl(results, [{
+            "checkpoint": key, "complete": True, "settings": settings,
+            "fingerprint": fingerprints[key],
+        }])  # fmt: skip
     rows = [
         r
         for r in read_jsonl(results)
         if r.get("settings") == settings and "dataset" in r and r["units"] in units
-    ]
+        and r.get("fingerprint") == fingerprints.get(r["checkpoint"])
+    ]  # fmt: skip
     write_tables(rows, out)
     return rows
 
