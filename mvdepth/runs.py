@@ -212,6 +212,41 @@ def list_checkpoints(folder: str | Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
+class CorruptCheckpointError(ValueError):
+    """A checkpoint file cannot be read or is not a complete mvdepth checkpoint."""
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """A training checkpoint's state; :class:`CorruptCheckpointError` naming the file for a
+    truncated, garbled or incomplete one (whatever ``torch.load`` raised is in the message)."""
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # EOFError, UnpicklingError, zip errors, RuntimeError...
+        raise CorruptCheckpointError(
+            f"{path}: unreadable checkpoint ({type(error).__name__}: {error})"
+        ) from error
+    missing = [
+        k for k in ("model", "config", "step") if not isinstance(state, dict) or k not in state
+    ]
+    if missing:
+        raise CorruptCheckpointError(f"{path}: not a complete mvdepth checkpoint (no {missing})")
+    return state
+
+
+def newest_intact_checkpoint(folder: str | Path) -> tuple[Path, dict] | None:
+    """The newest checkpoint in ``folder`` that reads, with its state; every newer unreadable
+    one is skipped with a warning naming it (``None`` when there is none)."""
+    import warnings
+
+    for path in reversed(list_checkpoints(folder)):
+        try:
+            return path, read_checkpoint(path)
+        except CorruptCheckpointError as error:
+            warnings.warn(f"{error}; using the previous checkpoint", stacklevel=2)
+    return None
+
+
 def resolve_resume(resume: str | None, folder: str | Path) -> Path | None:
     """``None`` -> no resume; ``auto`` -> the newest checkpoint in ``folder`` (or none yet);
     a path -> that file (an error naming it when it does not exist)."""
@@ -410,13 +445,16 @@ def training_mean_depth(path: str | Path) -> float | None:
 
 def model_file(path: str | Path) -> Path:
     """The weights file that ``path`` stands for: a file as given, a run directory's
-    ``model.safetensors`` if the run finished, else its newest checkpoint."""
+    ``model.safetensors`` if the run finished, else its newest readable checkpoint."""
     path = Path(path)
     if path.is_dir():
-        found = RunDir(path).model_files()
-        if not found:
-            raise FileNotFoundError(f"{path}: no model.safetensors and no checkpoints/")
-        path = found[-1]
+        run = RunDir(path)
+        if run.complete:
+            return run.model
+        found = newest_intact_checkpoint(run.checkpoints)
+        if found is None:
+            raise FileNotFoundError(f"{path}: no model.safetensors and no readable checkpoint")
+        return found[0]
     if not path.is_file():
         raise FileNotFoundError(f"model file {path} does not exist")
     return path
@@ -437,11 +475,10 @@ def load_model(path: str | Path, overrides: Sequence[str] = ()):
     from mvdepth.config import compose
     from mvdepth.model.build import load_model_weights
 
-    path = model_file(path)
+    given = Path(path)
+    path = model_file(given)
     if path.suffix == ".pt":
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        if not isinstance(state, dict) or "model" not in state or "config" not in state:
-            raise ValueError(f"{path} is not an mvdepth training checkpoint")
+        state = read_checkpoint(path)
         cfg, step = stored_config(state["config"]), state["step"]
     else:
         config = RunDir.of(path).config
@@ -458,6 +495,17 @@ def load_model(path: str | Path, overrides: Sequence[str] = ()):
     model = seeded_model(build)
     if path.suffix == ".pt":
         load_trainable_weights(model, state["model"], path)
-    else:
+        return model.eval(), cfg, step
+    try:
         load_model_weights(model, path)  # all weights, strictly
+    except ValueError:
+        raise  # a file of another model: named by the loader
+    except Exception as error:  # a truncated or garbled file
+        fallback = newest_intact_checkpoint(RunDir.of(path).checkpoints) if given.is_dir() else None
+        if fallback is None:
+            raise CorruptCheckpointError(f"{path}: unreadable weights ({error})") from error
+        import warnings
+
+        warnings.warn(f"{path}: unreadable weights ({error}); using {fallback[0]}", stacklevel=2)
+        return load_model(fallback[0], overrides)
     return model.eval(), cfg, step

@@ -4,6 +4,7 @@ import itertools
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import warnings
@@ -551,3 +552,51 @@ def test_one_writer_per_run_directory(tmp_path):
     lock.release()
     with RunLock(tmp_path) as clean:  # a clean release leaves nothing stale
         assert clean.stale is None
+
+
+def test_a_corrupt_newest_checkpoint_is_named_and_skipped(tmp_path):
+    """Resume, loading a run and evaluating it fall back to the newest readable checkpoint with
+    a warning naming the bad file; an explicit bad file is an error naming it; orphan
+    temporary files of a killed save are removed by the next writer."""
+    from mvdepth.eval.evaluate import evaluate_checkpoints
+    from mvdepth.runs import CorruptCheckpointError, list_checkpoints, load_model, read_checkpoint
+
+    Trainer(config(tmp_path, "train.steps=4", "train.save_every=2", "train.val_every=4")).run()
+    (tmp_path / "model.safetensors").unlink()  # as if killed before the end
+    early, late = list_checkpoints(tmp_path / "checkpoints")
+    late.write_bytes(late.read_bytes()[:1000])  # truncated mid-write by a full disk, say
+    orphan = tmp_path / "checkpoints" / ".checkpoint-00000006.pt.x1y2.tmp"
+    orphan.write_bytes(b"partial")
+    with pytest.raises(CorruptCheckpointError, match=re.escape(str(late))):
+        read_checkpoint(late)
+    with pytest.warns(UserWarning, match=re.escape(str(late))):
+        model, cfg, step = load_model(tmp_path)
+    assert step == 2
+    with pytest.warns(UserWarning, match=re.escape(str(late))):
+        resumed = Trainer(
+            config(tmp_path, "train.steps=6", "train.save_every=2", "train.val_every=6")
+        )
+    assert resumed.step == 2 and not orphan.exists()
+    resumed.close()
+    with pytest.warns(UserWarning, match="not evaluated"):
+        rows = evaluate_checkpoints([early, late], tmp_path / "eval", units=("normalised",))
+    assert {r["step"] for r in rows} == {2}
+
+
+def test_a_full_disk_says_so(tmp_path, monkeypatch):
+    import errno
+    from collections import namedtuple
+
+    from mvdepth.utils import io
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(io.shutil, "disk_usage", lambda _: usage(10, 10, 0))
+    target = tmp_path / "checkpoint-00000010.pt"
+    with pytest.raises(
+        OSError, match=rf"no space left on device writing {re.escape(str(target))}"
+    ) as info:
+        with io.atomic_path(target) as tmp:
+            tmp.write_bytes(b"x" * 100)
+            raise RuntimeError("unexpected pos 2358784 vs 2358672")  # torch.save on a full disk
+    assert info.value.errno == errno.ENOSPC and "100 bytes written" in str(info.value)
+    assert not list(tmp_path.iterdir())  # no partial file left

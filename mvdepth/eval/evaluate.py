@@ -13,6 +13,7 @@ import csv
 import io
 import json
 import math
+import warnings
 from contextlib import nullcontext
 from pathlib import Path
 
@@ -54,7 +55,12 @@ def evaluate_checkpoints(
     overrides) are not recomputed (resume); anything else is. The tables are rewritten at the
     end from the rows of the files as they are now.
     """
-    from mvdepth.runs import file_fingerprint, load_model, training_mean_depth
+    from mvdepth.runs import (
+        CorruptCheckpointError,
+        file_fingerprint,
+        load_model,
+        training_mean_depth,
+    )
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -78,7 +84,11 @@ def evaluate_checkpoints(
     todo = [c for c in checkpoints if str(c) not in complete]
     for checkpoint in tqdm(todo, desc="checkpoints", unit="ckpt", disable=len(todo) < 2):
         key = str(checkpoint)
-        model, cfg, step = load_model(checkpoint, overrides)
+        try:
+            model, cfg, step = load_model(checkpoint, overrides)
+        except CorruptCheckpointError as error:  # named, skipped, tried again next time
+            warnings.warn(f"{error}: not evaluated", stacklevel=2)
+            continue
         model = model.to(device)
         val_sets = build_val_sets(cfg, items)
         if not val_sets:

@@ -30,11 +30,15 @@ from mvdepth.config import data_entries, options_of
 from mvdepth.data import DynamicBatchSampler, MixtureDataset, build_dataset, collate_views
 from mvdepth.geometry import validate_cameras
 from mvdepth.runs import (
+    CorruptCheckpointError,
     RunDir,
     RunLock,
     check_resume,
     drop_metrics_after,
+    list_checkpoints,
     load_trainable_weights,
+    newest_intact_checkpoint,
+    read_checkpoint,
     resolve_resume,
     rng_state,
     save_checkpoint,
@@ -44,7 +48,7 @@ from mvdepth.runs import (
 from mvdepth.train.loss import DepthLoss
 from mvdepth.train.plots import plot_curves
 from mvdepth.train.schedule import lr_multiplier
-from mvdepth.utils.io import append_jsonl, save_safetensors_atomic
+from mvdepth.utils.io import append_jsonl, remove_orphans, save_safetensors_atomic
 from mvdepth.validation import build_val_sets, evaluate_dataset
 
 logger = logging.getLogger(__name__)
@@ -128,6 +132,10 @@ class Trainer:
         if self.lock is not None and self.lock.stale:
             logger.warning("%s: took over the lock of %s, which is no longer running",
                            self.run_dir.root, self.lock.stale)  # fmt: skip
+        if self.main:  # no other writer is alive (the lock): temporary files are orphans
+            for folder in (self.run_dir.root, self.checkpoints):
+                for orphan in remove_orphans(folder):
+                    logger.warning("removed %s, left by a writer killed mid-save", orphan)
         try:
             self._setup(cfg)
         except BaseException:
@@ -200,10 +208,22 @@ class Trainer:
 
     def _maybe_resume(self, resume) -> Path | None:
         self.consumed = 0
-        path = resolve_resume(resume, self.checkpoints)
-        if path is None:
-            return None
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        if resume == "auto":
+            # The newest checkpoint that reads: a corrupt newer one is named and skipped.
+            found = newest_intact_checkpoint(self.checkpoints)
+            if found is None and list_checkpoints(self.checkpoints):
+                raise CorruptCheckpointError(
+                    f"{self.checkpoints}: no checkpoint is readable; resume=null starts afresh "
+                    "(and replaces them)"
+                )
+            if found is None:
+                return None
+            path, state = found
+        else:
+            path = resolve_resume(resume, self.checkpoints)
+            if path is None:
+                return None
+            state = read_checkpoint(path)
         check_resume(state["config"], self.cfg, path)
         load_trainable_weights(self.unwrapped, state["model"], path)
         self.optimizer.load_state_dict(state["optimizer"])

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -24,20 +26,51 @@ def publish(tmp: str | Path, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
+TEMPORARY_SUFFIX = ".tmp"
+"""Temporary files of :func:`atomic_path` are ``.<name>.<random>.tmp`` beside their target."""
+
+
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """A temporary path beside ``path`` to write to; renamed onto ``path`` when the block ends
-    without an error, removed otherwise (so a crash mid-write never leaves a partial file)."""
+    without an error, removed otherwise (so a crash mid-write never leaves a partial file).
+
+    A write that fails because the disk filled up (``ENOSPC``, or a writer's own error such as
+    torch's "unexpected pos" while the device has no space left) is re-raised as an ``OSError``
+    that says so: the file, the bytes written before it filled and the space left."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMPORARY_SUFFIX)
     os.close(fd)
     tmp = Path(name)
     try:
         yield tmp
         publish(tmp, path)
+    except (OSError, RuntimeError) as error:
+        written = tmp.stat().st_size if tmp.exists() else 0
+        free = shutil.disk_usage(path.parent).free
+        if getattr(error, "errno", None) == errno.ENOSPC or free < (1 << 20):
+            raise OSError(
+                errno.ENOSPC,
+                f"no space left on device writing {path}: {written:,} bytes written before "
+                f"the disk filled, {free:,} bytes free ({error})",
+            ) from error
+        raise
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def remove_orphans(folder: str | Path) -> list[Path]:
+    """Delete the temporary files :func:`atomic_path` left in ``folder`` when its writer was
+    killed mid-write; call it only while no other process writes there (the run lock). Returns
+    what was removed."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    orphans = [p for p in folder.glob(f".*{TEMPORARY_SUFFIX}") if p.is_file()]
+    for orphan in orphans:
+        orphan.unlink(missing_ok=True)
+    return orphans
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
