@@ -600,3 +600,14 @@ def test_a_full_disk_says_so(tmp_path, monkeypatch):
             raise RuntimeError("unexpected pos 2358784 vs 2358672")  # torch.save on a full disk
     assert info.value.errno == errno.ENOSPC and "100 bytes written" in str(info.value)
     assert not list(tmp_path.iterdir())  # no partial file left
+
+
+def test_ray_encodings_train_in_bf16(tmp_path):
+    """pe=ucpe_tadd train.precision=bf16 (autocast): the ray frames are built in float32
+    whatever the autocast, so a step runs (it crashed in pe/rays.py)."""
+    trainer = Trainer(config(
+        tmp_path, "pe=ucpe_tadd", "train.precision=bf16", "train.steps=1",
+        "train.val_every=1", "model.aggregator.num_heads=1",
+    ))  # fmt: skip
+    summary = trainer.run()
+    assert summary["step"] == 1 and math.isfinite(summary["final"]["val/synthetic/l1"])

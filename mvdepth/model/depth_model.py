@@ -113,19 +113,25 @@ class MVDepthModel(nn.Module):
         for kind in ATTENTION_KINDS:
             encoding = self.aggregator.encoding_of(kind, self.encoding)
             if encoding not in built:
-                built[encoding] = PEContext(
-                    encoding,
-                    head_dim=self.aggregator.head_dim,
-                    grid_size=grid,
-                    viewmats=extrinsics if encoding.uses_cameras else None,
-                    intrinsics=intrinsics if encoding.uses_cameras else None,
-                    image_size=(H, W),
-                    num_special_tokens=self.aggregator.patch_start_idx,
-                    device=images.device,
-                    validate=False,  # checked above, or trusted
-                )
+                with torch.autocast(images.device.type, enabled=False):  # cameras in fp32+
+                    built[encoding] = self._context(
+                        encoding, grid, extrinsics, intrinsics, (H, W), images.device
+                    )
             contexts[kind] = built[encoding]
         return self.aggregator(images, contexts, patch_offsets)
+
+    def _context(self, encoding, grid, extrinsics, intrinsics, image_size, device) -> PEContext:
+        return PEContext(
+            encoding,
+            head_dim=self.aggregator.head_dim,
+            grid_size=grid,
+            viewmats=extrinsics if encoding.uses_cameras else None,
+            intrinsics=intrinsics if encoding.uses_cameras else None,
+            image_size=image_size,
+            num_special_tokens=self.aggregator.patch_start_idx,
+            device=device,
+            validate=False,  # checked above, or trusted
+        )
 
     @property
     def needs_cameras(self) -> bool:
