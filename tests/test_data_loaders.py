@@ -1,6 +1,7 @@
 """Native dataset loaders on fixtures written in each dataset's exact byte format."""
 
 import json
+import re
 
 import cv2
 import numpy as np
@@ -320,3 +321,33 @@ def test_augmentation_keeps_geometry_and_shared_jitter(tmp_path):
     # Crop-scale augmentation changes K consistently: views still agree with each other.
     agree, through = reprojection(item, 0, 1, tolerance=0.03)
     assert agree > 0.5 and through < 0.08
+
+
+@pytest.mark.parametrize("suffix", [".jpg", ".png"])
+def test_truncated_images_are_bad_samples_not_grey_pictures(tmp_path, suffix):
+    """OpenCV decodes a truncated JPEG or PNG into a partly grey picture without an error; the
+    readers refuse it, naming the file (the loaders then skip and count the sample)."""
+    import cv2
+
+    from mvdepth.data.index import BadSample
+    from mvdepth.data.readers import read_png16, read_rgb
+
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    whole = tmp_path / f"whole{suffix}"
+    cv2.imwrite(str(whole), image)
+    assert read_rgb(whole).shape == (48, 64, 3)
+    cut = tmp_path / f"cut{suffix}"
+    data = whole.read_bytes()
+    # JPEG: two thirds of the file (OpenCV fills the rest grey); PNG: all but its IEND chunk.
+    cut.write_bytes(data[: len(data) * 2 // 3] if suffix == ".jpg" else data[:-12])
+    if suffix == ".jpg":
+        assert cv2.imread(str(cut)) is not None  # OpenCV alone would accept it, grey-filled
+    with pytest.raises(BadSample, match=re.escape(str(cut))):
+        read_rgb(cut)
+    if suffix == ".png":
+        depth = tmp_path / "depth.png"
+        cv2.imwrite(str(depth), rng.integers(0, 5000, (48, 64)).astype(np.uint16))
+        depth.write_bytes(depth.read_bytes()[:-20])
+        with pytest.raises(BadSample, match=re.escape(str(depth))):
+            read_png16(depth)

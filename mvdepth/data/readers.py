@@ -11,10 +11,33 @@ import numpy as np
 
 from mvdepth.data.index import BadSample
 
+_JPEG_END = b"\xff\xd9"
+_PNG_END = b"IEND\xaeB`\x82"
+
+
+def _check_complete(path: str | Path, data: bytes) -> None:
+    """OpenCV decodes a truncated JPEG or PNG into a partly grey picture without an error:
+    refuse files that end before their format's end marker (JPEG's EOI may be followed by a
+    few bytes of padding or metadata)."""
+    if data[:2] == b"\xff\xd8" and _JPEG_END not in data[-64:]:
+        raise BadSample(f"truncated image {path}: no JPEG end-of-image marker")
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and not data.rstrip(b"\x00").endswith(_PNG_END):
+        raise BadSample(f"truncated image {path}: no PNG IEND chunk at its end")
+
+
+def _decode(path: str | Path, flags: int) -> np.ndarray | None:
+    try:
+        data = Path(path).read_bytes()
+    except OSError:
+        return None
+    _check_complete(path, data)
+    return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+
 
 def read_rgb(path: str | Path) -> np.ndarray:
-    """``(H, W, 3)`` uint8 RGB; RGBA is composited on white (VGGT's inference convention)."""
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    """``(H, W, 3)`` uint8 RGB; RGBA is composited on white (VGGT's inference convention).
+    A truncated JPEG or PNG is an unreadable sample (:class:`BadSample` naming the file)."""
+    image = _decode(path, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise BadSample(f"unreadable image {path}")
     if image.ndim == 2:
@@ -28,8 +51,8 @@ def read_rgb(path: str | Path) -> np.ndarray:
 
 
 def read_png16(path: str | Path) -> np.ndarray:
-    """A 16-bit single-channel PNG as ``(H, W)`` uint16."""
-    data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    """A 16-bit single-channel PNG as ``(H, W)`` uint16 (a truncated file is a bad sample)."""
+    data = _decode(path, cv2.IMREAD_UNCHANGED)
     if data is None:
         raise BadSample(f"unreadable depth file {path}")
     if data.dtype != np.uint16 or data.ndim != 2:
