@@ -222,6 +222,16 @@ def test_bad_inputs(posed_scene, tiny_run, tmp_path):
     with pytest.raises(PredictInputError, match="listed in .* are not under.*view_9.png"):
         load_posed_views(root / "sparse", listing)
     listing.unlink()
+    # A 16-bit or a truncated image is named, not a traceback.
+    deep = cv2.imread(str(root / "images" / "view_0.png")).astype(np.uint16) * 257
+    cv2.imwrite(str(images / "view_1.png"), deep)
+    with pytest.raises(PredictInputError, match="view_1.png is uint16, expected 8-bit"):
+        load_posed_views(root / "sparse", images)
+    data = (root / "images" / "view_1.png").read_bytes()
+    (images / "view_1.png").write_bytes(data[: len(data) // 2])
+    with pytest.raises(PredictInputError, match="view_1.png"):
+        load_posed_views(root / "sparse", images)
+    (images / "view_1.png").write_bytes(data)
     small = cv2.resize(cv2.imread(str(root / "images" / "view_0.png")), (56, 42))
     cv2.imwrite(str(images / "view_2.png"), small)
     with pytest.raises(PredictInputError, match="view_2.png is 56x42 but its camera"):

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from mvdepth.data.index import BadSample
 from mvdepth.data.readers import read_rgb
 from mvdepth.data.transforms import View, resize, target_shape
 from mvdepth.export.cameras import (
@@ -135,7 +136,10 @@ def load_posed_views(cameras: str | Path, images: str | Path) -> list[PosedView]
     views = []
     for name in sorted(files):
         camera: PosedImage = posed[name]
-        image = read_rgb(files[name])
+        try:
+            image = read_rgb(files[name])
+        except BadSample as error:  # unreadable, truncated, 16-bit: named, not a traceback
+            raise PredictInputError(str(error)) from None
         if image.shape[:2] != tuple(camera.size):
             raise PredictInputError(
                 f"{files[name]} is {image.shape[1]}x{image.shape[0]} but its camera in {cameras} "
