@@ -351,3 +351,26 @@ def test_truncated_images_are_bad_samples_not_grey_pictures(tmp_path, suffix):
         depth.write_bytes(depth.read_bytes()[:-20])
         with pytest.raises(BadSample, match=re.escape(str(depth))):
             read_png16(depth)
+
+
+@pytest.mark.parametrize("name", sorted(LOADERS))
+def test_every_loader_checks_the_image_size_against_its_camera(name, tmp_path, monkeypatch):
+    """A frame stored at 0.8x would get intrinsics 1.25x too large: every loader refuses it,
+    naming the file and both sizes (the sample is then skipped and counted)."""
+    import cv2
+
+    from mvdepth.data import readers
+    from mvdepth.data.index import BadSample
+
+    dataset = LOADERS[name](tmp_path)[0]
+    entry = dataset.index[0]
+    dataset.read_frame(entry, 0)  # as written: fine
+    original = readers.read_rgb
+
+    def shrunk(path):
+        image = original(path)
+        return cv2.resize(image, (image.shape[1] * 4 // 5, image.shape[0] * 4 // 5))
+
+    monkeypatch.setattr(readers, "read_rgb", shrunk)
+    with pytest.raises(BadSample, match=r"is \d+x\d+, its camera record says \d+x\d+"):
+        dataset.read_frame(entry, 0)

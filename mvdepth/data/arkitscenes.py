@@ -25,7 +25,7 @@ import numpy as np
 
 from mvdepth.data.base import Frame, MultiViewDataset
 from mvdepth.data.index import BadSample, SceneEntry
-from mvdepth.data.readers import read_png16, read_rgb
+from mvdepth.data.readers import read_png16, read_rgb_of_size
 from mvdepth.geometry.conventions import (
     from_arkit_traj,
     interpolate_poses,
@@ -208,7 +208,9 @@ class ARKitScenesDataset(MultiViewDataset):
 
     def read_frame(self, entry: SceneEntry, i: int) -> Frame:
         folder = self.capture_dir(entry.info["fold"], entry.scene)
-        image = read_rgb(folder / self.image_asset / f"{entry.frames[i]}.png")
+        image = read_rgb_of_size(
+            folder / self.image_asset / f"{entry.frames[i]}.png", entry.info["size"]
+        )
         depth_name = entry.info["depth_files"].get(str(i), f"{entry.frames[i]}.png")
         depth_path = folder / "lowres_depth" / depth_name
         depth = read_png16(depth_path).astype(np.float32) / 1000.0

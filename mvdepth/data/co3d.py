@@ -18,7 +18,7 @@ import numpy as np
 
 from mvdepth.data.base import Frame, MultiViewDataset
 from mvdepth.data.index import BadSample, SceneEntry
-from mvdepth.data.readers import read_json, read_mask, read_png16, read_rgb
+from mvdepth.data.readers import read_json, read_mask, read_png16, read_rgb_of_size
 from mvdepth.geometry.conventions import from_pytorch3d
 
 SEEN_CATEGORIES = (
@@ -176,13 +176,7 @@ class CO3DDataset(MultiViewDataset):
 
     def read_frame(self, entry: SceneEntry, i: int) -> Frame:
         image_path, depth_path, mask_path = self.frame_paths(entry, i)
-        size = entry.info["size"]
-        image = read_rgb(image_path)
-        if list(image.shape[:2]) != list(size):
-            raise BadSample(
-                f"{image_path} is {image.shape[0]}x{image.shape[1]}, "
-                f"annotations say {size[0]}x{size[1]}"
-            )
+        image = read_rgb_of_size(image_path, entry.info["size"])
         depth = decode_depth(depth_path, entry.info.get("depth_scales", [1.0] * (i + 1))[i])
         if self.use_depth_masks:
             mask = read_mask(mask_path)

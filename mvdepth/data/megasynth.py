@@ -17,7 +17,7 @@ import numpy as np
 
 from mvdepth.data.base import Frame, MultiViewDataset
 from mvdepth.data.index import BadSample, SceneEntry
-from mvdepth.data.readers import read_exr_channel, read_json, read_rgb
+from mvdepth.data.readers import read_exr_channel, read_json, read_rgb_of_size
 from mvdepth.geometry.conventions import pinhole
 
 SKY_DEPTH = 1e6
@@ -104,7 +104,7 @@ class MegaSynthDataset(MultiViewDataset):
         renderings = self.root / entry.info["folder"] / "renderings"
         stem = entry.frames[i]
         depth = decode_depth(renderings / f"{stem}_depth.exr")
-        image = read_rgb(renderings / f"{stem}_rgba.png")
+        image = read_rgb_of_size(renderings / f"{stem}_rgba.png", entry.info["size"])
         if self.opaque_only:
             import cv2
 

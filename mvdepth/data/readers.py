@@ -50,6 +50,18 @@ def read_rgb(path: str | Path) -> np.ndarray:
     return np.ascontiguousarray(image[..., ::-1])
 
 
+def read_rgb_of_size(path: str | Path, size) -> np.ndarray:
+    """:func:`read_rgb`, and the image must have the ``(H, W)`` its camera record was made for
+    (else its intrinsics are off by the ratio): a :class:`BadSample` naming the file."""
+    image = read_rgb(path)
+    if size is not None and list(image.shape[:2]) != [int(s) for s in size]:
+        raise BadSample(
+            f"{path} is {image.shape[0]}x{image.shape[1]}, its camera record says "
+            f"{int(size[0])}x{int(size[1])}"
+        )
+    return image
+
+
 def read_png16(path: str | Path) -> np.ndarray:
     """A 16-bit single-channel PNG as ``(H, W)`` uint16 (a truncated file is a bad sample)."""
     data = _decode(path, cv2.IMREAD_UNCHANGED)

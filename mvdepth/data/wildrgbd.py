@@ -18,7 +18,7 @@ import numpy as np
 
 from mvdepth.data.base import Frame, MultiViewDataset
 from mvdepth.data.index import BadSample, SceneEntry
-from mvdepth.data.readers import read_json, read_mask, read_png16, read_rgb
+from mvdepth.data.readers import read_json, read_mask, read_png16, read_rgb_of_size
 from mvdepth.geometry.conventions import from_column_major_intrinsics, invert_rigid
 
 
@@ -108,7 +108,7 @@ class WildRGBDDataset(MultiViewDataset):
     def read_frame(self, entry: SceneEntry, i: int) -> Frame:
         folder = self.root / entry.scene.split("/")[0] / "scenes" / entry.scene.split("/")[1]
         stem = entry.frames[i]
-        image = read_rgb(folder / "rgb" / f"{stem}.png")
+        image = read_rgb_of_size(folder / "rgb" / f"{stem}.png", entry.info["size"])
         depth = read_png16(folder / "depth" / f"{stem}.png").astype(np.float32) / 1000.0
         if self.max_depth is not None:
             depth[depth > self.max_depth] = 0.0
