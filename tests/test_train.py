@@ -604,10 +604,17 @@ def test_a_full_disk_says_so(tmp_path, monkeypatch):
 
 def test_ray_encodings_train_in_bf16(tmp_path):
     """pe=ucpe_tadd train.precision=bf16 (autocast): the ray frames are built in float32
-    whatever the autocast, so a step runs (it crashed in pe/rays.py)."""
-    trainer = Trainer(config(
-        tmp_path, "pe=ucpe_tadd", "train.precision=bf16", "train.steps=1",
-        "train.val_every=1", "model.aggregator.num_heads=1",
-    ))  # fmt: skip
-    summary = trainer.run()
-    assert summary["step"] == 1 and math.isfinite(summary["final"]["val/synthetic/l1"])
+    whatever the autocast, so a step runs (it crashed in pe/rays.py). Its own process:
+    accelerate fixes the precision once per process."""
+    result = subprocess.run(
+        [sys.executable, "-m", "mvdepth.train.cli", "experiment=demo", "pe=ucpe_tadd",
+         "train.precision=bf16", "train.steps=1", "train.val_every=1", "train.tensorboard=false",
+         "data.image_width=56", "data.max_images=4", "data.views=[2,2]", "data.val.0.items=2",
+         "data.val.0.image_size=[28,56]", "model.backbone.embed_dim=32",
+         "model.aggregator.embed_dim=32", "model.aggregator.num_heads=1", f"run_dir={tmp_path}"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert (
+        "val/synthetic/l1: step 0" in result.stdout and (tmp_path / "model.safetensors").is_file()
+    )
