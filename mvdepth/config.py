@@ -9,6 +9,7 @@ config instead and changes only what the overrides name (:func:`compose` with ``
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -27,7 +28,7 @@ def _ablation_name(qk: str, vo: str, *options) -> str:
     option (given in ``pe/ablation.yaml``'s order) that differs from that file's default, so a
     run directory says everything that was trained
     (``qk_tadd+2D__vo_tadd+2D__tadd_attention_blockwise``)."""
-    defaults = OmegaConf.load(CONFIG_DIR / "pe" / "ablation.yaml")
+    defaults = _ablation_defaults()
     keys = [key for key in defaults if key not in ("name", "qk", "vo")]
     extra = [
         f"{key}_{value}"
@@ -35,6 +36,12 @@ def _ablation_name(qk: str, vo: str, *options) -> str:
         if str(defaults[key]) != str(value)
     ]
     return "__".join([f"qk_{qk}", f"vo_{vo}", *extra])
+
+
+@functools.lru_cache(maxsize=1)
+def _ablation_defaults() -> DictConfig:
+    """``pe/ablation.yaml`` read once (the resolver runs at every access of ``pe.name``)."""
+    return OmegaConf.load(CONFIG_DIR / "pe" / "ablation.yaml")
 
 
 OmegaConf.register_new_resolver("ablation_name", _ablation_name, replace=True)

@@ -93,6 +93,7 @@ def evaluate_checkpoints(
         val_sets = build_val_sets(cfg, items)
         if not val_sets:
             raise ValueError(f"{checkpoint}: its config has no data.val sets to evaluate")
+        mean_depth = training_mean_depth(checkpoint)  # one read per checkpoint, not per set
         for name, (dataset, count) in val_sets.items():
             missing = tuple(u for u in units if (key, name, u) not in done)
             if not missing:
@@ -100,7 +101,7 @@ def evaluate_checkpoints(
             means = evaluate_dataset(
                 model, dataset, range(count), device=device, autocast=autocast,
                 alignment=alignment, max_depth=max_depth, units=missing, progress=name,
-                mean_depth=training_mean_depth(checkpoint),
+                mean_depth=mean_depth,
             )  # fmt: skip
             rows = [
                 {

@@ -244,19 +244,14 @@ def predict_depth(
     for group in tqdm(groups, desc="forwards", unit="group", disable=len(groups) < 2):
         depth, confidence = _predict_group(model, [views[i] for i in group], size, centres, device)
         for k, i in enumerate(group):
-            weighted, weight, total = sums.get(i, (0.0, 0.0, 0.0))
-            sums[i] = (
-                weighted + depth[k] * confidence[k],
-                weight + confidence[k],
-                total + confidence[k],
-            )
+            weighted, weight, count = sums.get(i, (0.0, 0.0, 0))
+            sums[i] = (weighted + depth[k] * confidence[k], weight + confidence[k], count + 1)
     depths, confidences = [], []
     for i, view in enumerate(views):
-        weighted, weight, total = sums[i]
-        counts = sum(i in g for g in groups)
+        weighted, weight, count = sums[i]
         shape = view.image.shape[:2]
         depths.append(_resize_map(weighted / weight, shape))
-        confidences.append(_resize_map(total / counts, shape))
+        confidences.append(_resize_map(weight / count, shape))
     return Prediction([v.name for v in views], depths, confidences, views)
 
 
