@@ -20,7 +20,7 @@ def test_benchmark_suite_writes_json_and_tables(tmp_path):
         "--frames", "1", "2", "--pes", "rope", "prope", "--image-size", "28", "42",
         "--attention-frames", "2", "--grid", "2", "3", "--heads", "2",
         "--datasets", "synthetic", "megasynth", "--items", "1", "--views", "2",
-        "--view-size", "28", "56",
+        "--view-size", "28", "56", "--predict-views", "3", "--max-views", "2", "3",
     )  # fmt: skip
     model = json.loads((tmp_path / "model.json").read_text())
     assert model["machine"]["torch"] and "tools/benchmark.py" in model["command"]
@@ -37,7 +37,13 @@ def test_benchmark_suite_writes_json_and_tables(tmp_path):
     }  # fmt: skip
     data = json.loads((tmp_path / "data.json").read_text())
     assert [r["dataset"] for r in data["rows"]] == ["synthetic", "megasynth"]
-    for suite in ("model", "attention", "data"):
+    predict = json.loads((tmp_path / "predict.json").read_text())
+    assert [(r["views"], r["max_views"], r["groups"]) for r in predict["rows"]] == [
+        (3, 2, 2), (3, 3, 1),
+    ]  # fmt: skip
+    for row in predict["rows"]:
+        assert row["seconds_per_view"] == row["seconds"] / 3 and row["peak_mib"] > 0
+    for suite in ("model", "attention", "data", "predict"):
         table = (tmp_path / f"{suite}.md").read_text()
         assert table.startswith(f"## {suite}") and table.strip() in text
 

@@ -1,8 +1,10 @@
-"""``mvdepth-benchmark``: the model per PE preset, multi-view attention, the data loaders.
+"""``mvdepth-benchmark``: the model per PE preset, multi-view attention, the data loaders,
+prediction per view.
 
     mvdepth-benchmark                                      # all suites, CPU defaults
     mvdepth-benchmark --suites model --frames 1 2 4 8 16 24 32 64
     mvdepth-benchmark --suites model --device cuda          # vggt_1b, 518 x 518, bf16
+    mvdepth-benchmark --suites predict --model small --predict-views 24 --max-views 8 24
 
 (``python tools/benchmark.py ...`` is the same command.)
 
@@ -11,7 +13,9 @@ Writes ``<out>/<suite>.json`` (rows plus machine, versions and command) and ``<o
 ``--repeats`` calls after one warm-up, synchronised on CUDA; peak memory is CUDA's allocator
 peak or, on the CPU, the exact tensor-allocation peak from the profiler (measured in a separate
 call). On CUDA the model suite defaults to ``vggt_1b`` at 518 x 518 in bf16 with gradient
-checkpointing in the training step; on the CPU to ``tiny`` at 224 x 224 in float32.
+checkpointing in the training step; on the CPU to ``tiny`` at 224 x 224 in float32. The
+predict suite times ``mvdepth-predict``'s depth step (the whole model, grouped forwards and
+fusion) per input view, with the same model and size defaults.
 """
 
 # ruff: noqa: E402  (quiet the profiler's C++ logging before torch loads)
@@ -33,11 +37,12 @@ from mvdepth.bench.attention import ATTENTION_PRESETS, attention_table, bench_at
 from mvdepth.bench.data import SOURCES, bench_data, data_table
 from mvdepth.bench.measure import machine_info
 from mvdepth.bench.model import bench_model, model_table
+from mvdepth.bench.predict import bench_predict, predict_table
 from mvdepth.pe import ENCODINGS
 from mvdepth.utils.io import write_text_atomic
 from mvdepth.utils.markdown import markdown_table
 
-SUITES = ("model", "attention", "data")
+SUITES = ("model", "attention", "data", "predict")
 CAMERA_PRESETS = [p for p in ENCODINGS if p != "none"]
 
 
@@ -73,7 +78,13 @@ def main(argv: list[str] | None = None) -> None:
     data.add_argument("--views", type=int, default=8)
     data.add_argument("--view-size", type=int, nargs=2, default=[392, 518], metavar=("H", "W"))
     data.add_argument("--items", type=int, default=12)
+    predict = parser.add_argument_group("predict suite (also --model, --image-size)")
+    predict.add_argument("--predict-pe", default="dppe_dual", choices=list(ENCODINGS))
+    predict.add_argument("--predict-views", type=int, nargs="+", default=[8, 24])
+    predict.add_argument("--max-views", type=int, nargs="+", default=[8, 24])
     args = parser.parse_args(argv)
+    if min(args.max_views) < 2:
+        parser.error(f"--max-views must be >= 2, got {args.max_views}")
 
     device = torch.device(args.device)
     cuda = device.type == "cuda"
@@ -83,11 +94,13 @@ def main(argv: list[str] | None = None) -> None:
         else shlex.join(["mvdepth-benchmark", *argv])
     )
     machine = machine_info(device)
+    model_name = args.model or ("vggt_1b" if cuda else "tiny")
+    image_size = args.image_size or ([518, 518] if cuda else [224, 224])
     for suite in args.suites:
         if suite == "model":
             settings = {
-                "model": args.model or ("vggt_1b" if cuda else "tiny"),
-                "image_size": args.image_size or ([518, 518] if cuda else [224, 224]),
+                "model": model_name,
+                "image_size": image_size,
                 "dtype": args.dtype or ("bfloat16" if cuda else "float32"),
                 "checkpointing": args.checkpointing if args.checkpointing is not None else cuda,
                 "compile": args.compile,
@@ -107,6 +120,16 @@ def main(argv: list[str] | None = None) -> None:
                 dtype=args.dtype or ("bfloat16" if cuda else "float32"), repeats=args.repeats,
             )  # fmt: skip
             headers, table = attention_table(rows)
+        elif suite == "predict":
+            settings = {"model": model_name, "pe": args.predict_pe, "image_size": image_size}
+            rows = bench_predict(
+                model_name, args.predict_pe, args.predict_views, args.max_views,
+                tuple(image_size), device=device, repeats=args.repeats,
+                memory=not args.no_memory,
+            )  # fmt: skip
+            if not rows:
+                parser.error("--max-views: none is <= a count of --predict-views")
+            headers, table = predict_table(rows)
         else:
             settings = {"views": args.views, "size": args.view_size, "items": args.items}
             rows = bench_data(
