@@ -64,9 +64,10 @@ def compose(overrides: Sequence[str] = (), base: DictConfig | None = None) -> Di
     if isinstance(overrides, str):
         raise TypeError("overrides must be a sequence of 'key=value' strings, not one string")
     overrides = list(overrides)
+    parsed = _parse(overrides)
+    _check_encoding_name(parsed)
     if base is None:
         return _hydra_compose(overrides)
-    parsed = _parse(overrides)
     choices = [o for o in parsed if o.key_or_group in GROUPS]
     cfg = base.copy()
     if choices:
@@ -92,6 +93,21 @@ def compose(overrides: Sequence[str] = (), base: DictConfig | None = None) -> Di
 
 
 _ABSENT = object()
+
+
+def _check_encoding_name(parsed) -> None:
+    """``pe.name`` only labels an encoding (the run folder, tables): on its own it would run,
+    and record, one encoding under another's name. It is a rename inside ``pe=ablation`` only."""
+    renames = [o for o in parsed if o.key_or_group == "pe.name" and not o.is_delete()]
+    ablation = any(o.key_or_group == "pe" and o.value() == "ablation" for o in parsed)
+    if renames and not ablation:
+        value, presets = str(renames[0].value()), group_options("pe")
+        hint = f"pe={value}" if value in presets else f"pe=<{'|'.join(presets)}>"
+        raise ValueError(
+            f"config override {renames[0].input_line!r} renames the encoding without changing "
+            f"it; choose one with {hint}, or pe=ablation pe.qk=... pe.vo=... (pe.name= then "
+            "renames that)"
+        )
 
 
 def _hydra_compose(overrides: list[str]) -> DictConfig:

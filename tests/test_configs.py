@@ -88,6 +88,14 @@ def test_compose_is_mvdepth_trains_config_and_changes_a_run_only_where_asked():
             compose([bad], base=run)
     with pytest.raises(ValueError, match="train.stepz"):
         compose(["train.stepz=1"])
+    # pe.name only labels an encoding: alone it would run prope under another name.
+    for base in (None, run):
+        with pytest.raises(ValueError, match="'pe.name=rope' renames .* with pe=rope"):
+            compose(["pe.name=rope"], base=base)
+        with pytest.raises(ValueError, match="'pe.name=bogus' renames .* with pe=<ablation"):
+            compose(["pe.name=bogus"], base=base)
+    renamed = compose(["pe=ablation", "pe.qk=2D", "pe.vo=P", "pe.name=mine"])
+    assert (renamed.pe.name, renamed.pe.qk, renamed.pe.vo) == ("mine", "2D", "P")
 
 
 def test_train_help_names_itself_and_lists_the_choosable_groups():
