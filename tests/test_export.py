@@ -258,7 +258,9 @@ def test_bad_inputs(posed_scene, tiny_run, tmp_path):
     for view in views:
         view.extrinsics = views[0].extrinsics
     with pytest.raises(PredictInputError, match="coincide"):
-        predict_depth(torch.nn.Identity(), views, width=56)
+        predict_depth(torch.nn.Identity(), views, width=56)  # a pure rotation
+    with pytest.raises(PredictInputError, match="a single view"):
+        predict_depth(torch.nn.Identity(), views[:1], width=56)
     cloud = PointCloud(
         np.zeros((3, 3), np.float32), np.zeros((3, 3), np.uint8), np.full(3, np.nan, np.float32)
     )
@@ -310,6 +312,8 @@ def test_predict_reads_its_defaults_from_the_run(posed_scene, tiny_run, tmp_path
         (["--confidence-percentile", "100"], "confidence-percentile"),
         (["--voxel-size", "-1"], "voxel-size"),
         (["pe=bogus"], "pe/bogus"),
+        (["pe.name=bogus"], "renames the encoding without changing it"),
+        (["pe.nmae=rope"], "has no 'pe.nmae'"),
     ):
         with pytest.raises(SystemExit) as stopped:
             predict_cli.main([str(tiny_run), *args, "--out", str(tmp_path / "c"), *bad])
