@@ -110,7 +110,8 @@ def depth_metrics(
 
 
 class MetricMeans:
-    """Running means of per-sample metrics over samples (NaN samples are counted apart).
+    """Running means of per-sample metrics over samples (NaN samples are counted apart, and so
+    are samples that could not be read: ``excluded``).
 
     ``add`` takes the dict of :func:`depth_metrics` (any keys); ``state`` / ``from_state``
     turn the sums into one tensor, so that processes can all-reduce them.
@@ -121,6 +122,12 @@ class MetricMeans:
         self.sums = torch.zeros(len(self.keys), dtype=torch.float64)
         self.count = 0
         self.empty = 0
+        self.excluded = 0
+
+    @property
+    def total(self) -> int:
+        """Samples asked for: evaluated (``count``), without valid pixels, and unreadable."""
+        return self.count + self.empty + self.excluded
 
     def add(self, metrics: dict[str, Tensor]) -> None:
         values = torch.stack([metrics[k].detach().double().cpu() for k in self.keys], dim=-1)
@@ -130,13 +137,14 @@ class MetricMeans:
         self.empty += int((~usable).sum())
 
     def state(self) -> Tensor:
-        """``(len(keys) + 2,)``: the sums, the sample count and the empty-sample count."""
-        return torch.cat([self.sums, torch.tensor([self.count, self.empty], dtype=torch.float64)])
+        """``(len(keys) + 3,)``: the sums and the evaluated, empty and excluded counts."""
+        counts = torch.tensor([self.count, self.empty, self.excluded], dtype=torch.float64)
+        return torch.cat([self.sums, counts])
 
     def load_state(self, state: Tensor) -> None:
         state = state.double().cpu()
         self.sums = state[: len(self.keys)].clone()
-        self.count, self.empty = int(state[-2]), int(state[-1])
+        self.count, self.empty, self.excluded = (int(v) for v in state[-3:])
 
     def means(self) -> dict[str, float]:
         if self.count == 0:

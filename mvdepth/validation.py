@@ -6,6 +6,7 @@ tables); it sits below both, so neither imports the other.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Iterable
 from contextlib import AbstractContextManager, nullcontext
 
@@ -15,6 +16,7 @@ from tqdm.auto import tqdm
 
 from mvdepth.config import data_entries, options_of
 from mvdepth.data import build_dataset, collate_views
+from mvdepth.data.index import BadSample
 from mvdepth.metrics import METRICS, Alignment, MetricMeans, depth_metrics
 
 UNITS = ("normalised", "dataset")
@@ -61,6 +63,8 @@ def evaluate_dataset(
 ) -> dict[str, MetricMeans]:
     """Metrics of ``model`` over ``dataset[i]`` for ``i in indices``, one sample at a time.
 
+    A sample the dataset cannot read (:class:`~mvdepth.data.index.BadSample`: validation sets
+    never substitute another) is left out, named in a warning and counted in ``excluded``.
     Returns ``{units: MetricMeans}``; with ``mean_depth`` the normalised means also hold
     ``mean_depth_l1``, the L1 of predicting that depth everywhere (a floor any model must beat).
     ``max_depth`` is in the units of each table. ``progress``: a progress-bar label.
@@ -74,7 +78,14 @@ def evaluate_dataset(
     was_training = model.training
     model.eval()
     for i in tqdm(indices, desc=progress, disable=progress is None, unit="sample"):
-        batch = collate_views([dataset[i]])
+        try:
+            item = dataset[i]
+        except BadSample as error:
+            warnings.warn(f"left out of the evaluation: {error}", stacklevel=2)
+            for unit in units:
+                means[unit].excluded += 1
+            continue
+        batch = collate_views([item])
         images, valid = batch["images"].to(device), batch["valid"].to(device)
         target = batch["depths"].to(device)
         with autocast():

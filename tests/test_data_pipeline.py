@@ -199,7 +199,8 @@ def test_frame_sampling_modes():
     rng = np.random.default_rng(0)
     ids = sample_random(30, 8, rng)
     assert len(set(ids.tolist())) == 8
-    assert len(sample_random(3, 5, rng)) == 5
+    with pytest.raises(ValueError):  # never repeated frames
+        sample_random(3, 5, rng)
     window = sample_window(100, 4, rng, expand_ratio=2)
     assert (np.abs(window - window[0]) <= 4).all()
     # Overlap mode: a ring of inward-looking cameras; each new view within 60 deg of a chosen one.

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from mvdepth.data.base import Frame, MultiViewDataset
-from mvdepth.data.index import BadSample, SceneEntry
+from mvdepth.data.index import BadSample, SceneEntry, naming
 from mvdepth.data.readers import read_png16, read_rgb_of_size
 from mvdepth.geometry.conventions import (
     from_arkit_traj,
@@ -39,8 +39,11 @@ _ROTATIONS = {1: cv2.ROTATE_90_CLOCKWISE, 2: cv2.ROTATE_180, 3: cv2.ROTATE_90_CO
 
 
 def parse_timestamp(path: Path) -> float:
-    """``41069021_305.244.png`` -> 305.244."""
-    return float(path.stem.rsplit("_", 1)[1])
+    """``41069021_305.244.png`` -> 305.244 (:class:`BadSample` naming a file of another name)."""
+    try:
+        return float(path.stem.rsplit("_", 1)[1])
+    except (IndexError, ValueError):
+        raise BadSample(f"{path}: not a <video>_<timestamp> file name") from None
 
 
 def read_pincam(path: Path) -> tuple[tuple[int, int], np.ndarray]:
@@ -144,13 +147,26 @@ class ARKitScenesDataset(MultiViewDataset):
         folder = self.root / fold / video
         return folder / f"{video}_frames" if self.layout == "3dod" else folder
 
+    def index_sources(self, key: str) -> list[Path]:
+        fold, video = key.split("/")
+        folder = self.capture_dir(fold, video)
+        # Per-frame files are keyed by their folders' listings (stat-ing each of thousands of
+        # .pincam files per capture at every start would be slow).
+        return [
+            folder / "lowres_wide.traj",
+            folder / self.image_asset,
+            folder / "lowres_depth",
+            folder / f"{self.image_asset}_intrinsics",
+        ]
+
     def index_scene(self, key: str) -> SceneEntry:
         fold, video = key.split("/")
         folder = self.capture_dir(fold, video)
         traj = folder / "lowres_wide.traj"
         if not traj.exists():
             raise BadSample(f"{traj} not found")
-        times, poses = from_arkit_traj(traj.read_text().splitlines())
+        with naming(traj):
+            times, poses = from_arkit_traj(traj.read_text().splitlines())
         images = sorted((folder / self.image_asset).glob(f"{video}_*.png"), key=parse_timestamp)
         if not images:
             raise BadSample(f"no images in {folder / self.image_asset}")

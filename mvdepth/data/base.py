@@ -22,7 +22,14 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from mvdepth.data.index import BadSample, SceneEntry, SceneIndex, index_path
+from mvdepth.data.index import (
+    BadSample,
+    SceneEntry,
+    SceneIndex,
+    SkippedScene,
+    index_path,
+    source_fingerprint,
+)
 from mvdepth.data.sampling import sample_overlap, sample_random, sample_window
 from mvdepth.data.transforms import ColorJitter, View, crop_and_resize, resolve_item_key
 from mvdepth.geometry import normalize_scene
@@ -90,6 +97,10 @@ class MultiViewDataset(Dataset):
         max_skip_fraction: above this fraction of unusable samples (after 20 attempts) loading
             stops with :class:`DataQualityError`.
         max_retries: replacement attempts per item.
+        substitute: replace an unusable sample by another scene's (default: for ``train``
+            only). Otherwise (validation, a fixed split) an unusable sample raises
+            :class:`BadSample` naming its file, so that an evaluation can leave it out and count
+            it instead of scoring another sample twice.
         cache_dir: where the scene index is cached (default :func:`default_cache_dir`).
         index: a ready :class:`SceneIndex` (skips the cache).
         progress: progress bar when the index is built.
@@ -118,6 +129,7 @@ class MultiViewDataset(Dataset):
         min_valid_fraction: float = 0.01,
         max_skip_fraction: float = 0.05,
         max_retries: int = 10,
+        substitute: bool | None = None,
         cache_dir: str | Path | None = None,
         index: SceneIndex | None = None,
         progress: bool = True,
@@ -144,29 +156,48 @@ class MultiViewDataset(Dataset):
         self.min_valid_fraction = min_valid_fraction
         self.max_skip_fraction = max_skip_fraction
         self.max_retries = max_retries
+        self.substitute = split == "train" if substitute is None else substitute
         self.splits_dir = Path(splits_dir)
         self.stats: Counter = Counter()
         self.recent_failures: list[str] = []
 
         if index is None:
-            path = index_path(self.name, self.root, self.index_options(), cache_dir)
-            if path.exists():
-                index = SceneIndex.load(path)
-            else:
-                logger.info("%s: no index at %s, building it once", self.name, path)
-                index = SceneIndex.build(
-                    self.name,
-                    self.scene_keys(),
-                    self.index_scene,
-                    path,
-                    chunk_size=self.index_chunk_size,
-                    progress=progress,
-                )
+            index = self._cached_index(cache_dir, progress)
         self.full_index = index
         self.fixed_frames: list[list[str] | None] | None = None
         self.index = self._select_split(index, split_file)
         if len(self.index) == 0:
             raise ValueError(f"{self.name} {split} split at {self.root} has no usable scene")
+
+    def _cached_index(self, cache_dir, progress: bool) -> SceneIndex:
+        """The cached index when every key's sources are as it was built from; else one that
+        re-reads the keys that are new or changed (and drops those that are gone)."""
+        path = index_path(self.name, self.root, self.index_options(), cache_dir)
+        sources = {
+            key: source_fingerprint(self.root, self.index_sources(key)) for key in self.scene_keys()
+        }
+        previous = None
+        if path.exists():
+            try:
+                previous = SceneIndex.load(path)
+            except ValueError as error:
+                logger.warning("%s: rebuilding the index: %s", self.name, error)
+            else:
+                if previous.sources == sources:
+                    return previous
+                changed = [k for k in sources if previous.sources.get(k) != sources[k]]
+                gone = [k for k in previous.sources if k not in sources]
+                logger.warning(
+                    "%s: %d of %d index keys are new or changed since %s was built (e.g. %s) "
+                    "and %d are gone: re-indexing them",
+                    self.name, len(changed), len(sources), path, changed[:3], len(gone),
+                )  # fmt: skip
+        else:
+            logger.info("%s: no index at %s, building it once", self.name, path)
+        return SceneIndex.build(
+            self.name, sources, self.index_scene, path, previous=previous,
+            chunk_size=self.index_chunk_size, progress=progress,
+        )  # fmt: skip
 
     # --- what a dataset module provides -----------------------------------------------------
 
@@ -178,8 +209,14 @@ class MultiViewDataset(Dataset):
         """Cheap listing of what :meth:`index_scene` takes (sorted, deterministic)."""
         raise NotImplementedError
 
-    def index_scene(self, key: str) -> SceneEntry | list[SceneEntry]:
-        """Describe a scene (cameras in native resolution); raise :class:`BadSample` to skip."""
+    def index_sources(self, key: str) -> list[Path]:
+        """The files :meth:`index_scene` reads for ``key`` and the folders whose listing it
+        reads: the index is rebuilt for ``key`` when their sizes or mtimes change."""
+        raise NotImplementedError
+
+    def index_scene(self, key: str) -> SceneEntry | list[SceneEntry | SkippedScene]:
+        """Describe a scene (cameras in native resolution); raise :class:`BadSample` naming the
+        file to skip it (or return :class:`SkippedScene` for scenes of a multi-scene key)."""
         raise NotImplementedError
 
     def in_split(self, entry: SceneEntry) -> bool:
@@ -258,16 +295,16 @@ class MultiViewDataset(Dataset):
             try:
                 item = self.load_item(position, num_views, size, rng)
             except BadSample as error:
-                self._record_failure(failures, str(error))
-                position = int(rng.integers(len(self)))
-                continue
+                reason = str(error)
             except (OSError, ValueError, cv2.error) as error:  # unreadable file, bad number
-                scene = self.index.scenes[position]
-                self._record_failure(failures, f"{scene}: {type(error).__name__}: {error}")
-                position = int(rng.integers(len(self)))
-                continue
-            item["skipped"] = failures
-            return item
+                reason = f"{self.index.scenes[position]}: {type(error).__name__}: {error}"
+            else:
+                item["skipped"] = failures
+                return item
+            self._record_failure(failures, reason)
+            if not self.substitute:
+                raise BadSample(f"{self.name} sample {position} is unusable: {reason}")
+            position = int(rng.integers(len(self)))
         raise DataQualityError(
             f"{self.name}: {self.max_retries + 1} samples in a row unusable; last: {failures[-3:]}"
         )
@@ -285,17 +322,24 @@ class MultiViewDataset(Dataset):
             )
 
     def choose_frames(self, position: int, num_views: int, rng: np.random.Generator) -> np.ndarray:
-        """Frame rows (within the scene) for one item."""
+        """Frame rows (within the scene) for one item: ``num_views`` distinct frames. A scene
+        with fewer frames is an unusable sample for this item (:class:`BadSample`: in training
+        another scene is drawn and the skip counted), never one with repeated frames."""
         entry_frames = self.index.num_frames(position)
+        scene = self.index.scenes[position]
         if self.fixed_frames is not None and self.fixed_frames[position] is not None:
             wanted = self.fixed_frames[position]
             if len(wanted) < num_views:
-                raise ValueError(
-                    f"split file fixes {len(wanted)} frames for {self.index.scenes[position]}, "
-                    f"{num_views} requested"
+                raise BadSample(
+                    f"{scene}: the split file fixes {len(wanted)} frames, {num_views} views asked"
                 )
             lookup = {f: i for i, f in enumerate(self.index[position].frames)}
             return np.array([lookup[f] for f in wanted[:num_views]])
+        if entry_frames < num_views:
+            raise BadSample(
+                f"{scene}: {entry_frames} frames, {num_views} views asked (frames are never "
+                "repeated)"
+            )
         if self.sampling == "window":
             return sample_window(entry_frames, num_views, rng)
         if self.sampling == "overlap":

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from mvdepth.data.base import Frame, MultiViewDataset
-from mvdepth.data.index import BadSample, SceneEntry
+from mvdepth.data.index import BadSample, SceneEntry, SkippedScene, naming
 from mvdepth.data.readers import read_json, read_mask, read_png16, read_rgb_of_size
 from mvdepth.geometry.conventions import from_pytorch3d
 
@@ -102,49 +102,75 @@ class CO3DDataset(MultiViewDataset):
     def scene_keys(self) -> list[str]:
         return sorted(self.categories)
 
-    def index_scene(self, category: str) -> list[SceneEntry]:
+    def index_sources(self, category: str) -> list[Path]:
+        folder = self.root / category
+        return [
+            folder / "frame_annotations.jgz",
+            *([folder / "set_lists" / f"set_lists_{self.set_list}.json"] if self.set_list else []),
+            *([folder / "sequence_annotations.jgz"] if self.min_quality is not None else []),
+        ]
+
+    def index_scene(self, category: str) -> list[SceneEntry | SkippedScene]:
         folder = self.root / category
         annotations = folder / "frame_annotations.jgz"
         if not annotations.exists():
             raise BadSample(f"{annotations} not found")
         by_sequence: dict[str, list[dict]] = {}
-        for frame in read_json(annotations):
-            by_sequence.setdefault(frame["sequence_name"], []).append(frame)
+        with naming(annotations):
+            for frame in read_json(annotations):
+                by_sequence.setdefault(frame["sequence_name"], []).append(frame)
         lists: dict[str, set[str]] = {}
         if self.set_list is not None:
             path = folder / "set_lists" / f"set_lists_{self.set_list}.json"
-            for split, rows in read_json(path).items():
-                lists[split] = {row[0] for row in rows}
+            with naming(path):
+                for split, rows in read_json(path).items():
+                    lists[split] = {row[0] for row in rows}
         quality = {}
         if self.min_quality is not None:
-            for seq in read_json(folder / "sequence_annotations.jgz"):
-                quality[seq["sequence_name"]] = seq.get("viewpoint_quality_score") or 0.0
+            path = folder / "sequence_annotations.jgz"
+            with naming(path):
+                for seq in read_json(path):
+                    quality[seq["sequence_name"]] = float(seq.get("viewpoint_quality_score") or 0)
         entries = []
         for sequence, frames in sorted(by_sequence.items()):
             if len(frames) < self.min_frames:
                 continue
             if self.min_quality is not None and quality.get(sequence, 0.0) <= self.min_quality:
                 continue
-            frames.sort(key=lambda f: f["frame_number"])
-            cameras = [self._camera(f) for f in frames]
-            height, width = frames[0]["image"]["size"]
-            scales = [float(f["depth"].get("scale_adjustment", 1.0)) for f in frames]
-            entries.append(
-                SceneEntry(
-                    f"{category}/{sequence}",
-                    [Path(f["image"]["path"]).stem for f in frames],
-                    np.stack([c[0] for c in cameras]),
-                    np.stack([c[1] for c in cameras]),
-                    {
-                        "image_suffix": Path(frames[0]["image"]["path"]).suffix,
-                        "size": [height, width],
-                        "set_lists": sorted(k for k, v in lists.items() if sequence in v),
-                        # Stored only when some frame needs it (CO3D v2 ships 1.0 everywhere).
-                        **({"depth_scales": scales} if any(s != 1.0 for s in scales) else {}),
-                    },
-                )
-            )
+            scene = f"{category}/{sequence}"
+            try:
+                entries.append(self._sequence_entry(scene, frames, lists))
+            except BadSample as error:  # one malformed frame: only its sequence is left out
+                entries.append(SkippedScene(scene, f"{annotations}: {error}"))
         return entries
+
+    @staticmethod
+    def _sequence_entry(scene: str, frames: list[dict], lists: dict[str, set[str]]) -> SceneEntry:
+        """One sequence's entry from its frame annotations (:class:`BadSample` naming the
+        malformed frame)."""
+        with naming(f"sequence {scene!r}"):
+            frames = sorted(frames, key=lambda f: int(f["frame_number"]))
+        cameras = []
+        for frame in frames:
+            with naming(f"sequence {scene!r} frame {frame['frame_number']}"):
+                cameras.append(CO3DDataset._camera(frame))
+        with naming(f"sequence {scene!r}"):
+            height, width = (int(v) for v in frames[0]["image"]["size"])
+            scales = [float(f["depth"].get("scale_adjustment", 1.0)) for f in frames]
+            names = [Path(f["image"]["path"]) for f in frames]
+        return SceneEntry(
+            scene,
+            [name.stem for name in names],
+            np.stack([c[0] for c in cameras]),
+            np.stack([c[1] for c in cameras]),
+            {
+                "image_suffix": names[0].suffix,
+                "size": [height, width],
+                "set_lists": sorted(k for k, v in lists.items() if scene.split("/", 1)[1] in v),
+                # Stored only when some frame needs it (CO3D v2 ships 1.0 everywhere).
+                **({"depth_scales": scales} if any(s != 1.0 for s in scales) else {}),
+            },
+        )
 
     @staticmethod
     def _camera(frame: dict) -> tuple[np.ndarray, np.ndarray]:

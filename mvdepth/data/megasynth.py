@@ -69,6 +69,9 @@ class MegaSynthDataset(MultiViewDataset):
                 found.setdefault(str(path.parent.relative_to(self.root)), None)
         return sorted(found)
 
+    def index_sources(self, key: str) -> list[Path]:
+        return [self.root / key / "opencv_cameras.json"]
+
     def index_scene(self, key: str) -> SceneEntry:
         folder = self.root / key
         content = read_json(folder / "opencv_cameras.json")

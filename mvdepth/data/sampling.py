@@ -18,8 +18,8 @@ SamplingMode = Literal["random", "window", "overlap"]
 
 
 def sample_random(num_frames: int, num_views: int, rng: np.random.Generator) -> np.ndarray:
-    """``num_views`` frame indices, without repeats when the scene has enough frames."""
-    return rng.choice(num_frames, size=num_views, replace=num_frames < num_views)
+    """``num_views`` distinct frame indices (the scene must have that many)."""
+    return rng.choice(num_frames, size=num_views, replace=False)
 
 
 def sample_window(

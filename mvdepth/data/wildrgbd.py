@@ -17,9 +17,12 @@ from pathlib import Path
 import numpy as np
 
 from mvdepth.data.base import Frame, MultiViewDataset
-from mvdepth.data.index import BadSample, SceneEntry
+from mvdepth.data.index import BadSample, SceneEntry, naming
 from mvdepth.data.readers import read_json, read_mask, read_png16, read_rgb_of_size
 from mvdepth.geometry.conventions import from_column_major_intrinsics, invert_rigid
+
+VAL_LISTS = ("nvs_list.json", "camera_eval_list.json")
+"""A category's lists whose ``val`` scenes form the ``val`` split."""
 
 
 class WildRGBDDataset(MultiViewDataset):
@@ -65,6 +68,16 @@ class WildRGBDDataset(MultiViewDataset):
             f"{p.parent.parent.name}/{p.name}" for p in self.root.glob("*/scenes/*") if p.is_dir()
         )
 
+    def index_sources(self, key: str) -> list[Path]:
+        category, scene = key.split("/")
+        folder = self.root / category / "scenes" / scene
+        return [
+            folder / "metadata",
+            folder / "cam_poses.txt",
+            folder / "rgb",
+            *(self.root / category / name for name in VAL_LISTS),
+        ]
+
     def index_scene(self, key: str) -> SceneEntry:
         category, scene = key.split("/")
         folder = self.root / category / "scenes" / scene
@@ -86,10 +99,11 @@ class WildRGBDDataset(MultiViewDataset):
         if len(present) < self.min_frames:
             raise BadSample(f"{folder}: {len(present)} frames, fewer than {self.min_frames}")
         val = set()
-        for name in ("nvs_list.json", "camera_eval_list.json"):
+        for name in VAL_LISTS:
             path = self.root / category / name
             if path.exists():
-                val |= {Path(s).name for s in read_json(path).get("val", [])}
+                with naming(path):  # e.g. a list where {"train": [...], "val": [...]} belongs
+                    val |= {Path(s).name for s in read_json(path).get("val", [])}
         return SceneEntry(
             f"{category}/{scene}",
             [f"{ids[k]:05d}" for k in present],

@@ -112,6 +112,7 @@ def evaluate_checkpoints(
                     "units": unit,
                     "samples": means[unit].count,
                     "empty_samples": means[unit].empty,
+                    "excluded_samples": means[unit].excluded,
                     **means[unit].means(),
                     "settings": settings,
                     "fingerprint": fingerprints[key],
@@ -133,7 +134,9 @@ def evaluate_checkpoints(
     return rows
 
 
-COLUMNS = ("checkpoint", "step", "pe", "dataset", "units", "samples") + METRICS
+COLUMNS = (
+    "checkpoint", "step", "pe", "dataset", "units", "samples", "empty_samples", "excluded_samples",
+) + METRICS  # fmt: skip
 
 
 def _format(value) -> str:
@@ -161,7 +164,7 @@ def markdown_tables(rows: list[dict]) -> str:
         group, finals = _merge_final_weights(group)
         scale = "normalised scale" if unit == "normalised" else "dataset units"
         cells = [
-            [_format(c) for c in (_label(r, finals), r["step"], r["samples"])]
+            [_format(c) for c in (_label(r, finals), r["step"], _samples(r))]
             + [_format(r[m]) for m in METRICS]
             for r in group
         ]
@@ -169,12 +172,18 @@ def markdown_tables(rows: list[dict]) -> str:
         if unit == "normalised" and baseline:
             last = baseline[-1]
             cells.append(
-                [BASELINE, _format(last["step"]), _format(last["samples"])]
+                [BASELINE, _format(last["step"]), _samples(last)]
                 + [_format(last["mean_depth_l1"]) if m == "l1" else "–" for m in METRICS]
             )
         header = ("checkpoint", "step", "samples") + METRICS
         parts += [f"### {dataset} ({scale})\n", markdown_table(header, cells), ""]
     return "\n".join(parts)
+
+
+def _samples(row: dict) -> str:
+    """``evaluated of total``: samples without valid pixels or unreadable are not evaluated."""
+    total = row["samples"] + row.get("empty_samples", 0) + row.get("excluded_samples", 0)
+    return f"{row['samples']} of {total}"
 
 
 def _merge_final_weights(group: list[dict]) -> tuple[list[dict], set[str]]:

@@ -375,6 +375,8 @@ class Trainer:
             state = self.accelerator.reduce(means.state().to(self.device), reduction="sum")
             means.load_state(state)
             results.update({f"val/{name}/{k}": v for k, v in means.means().items()})
+            if means.excluded:  # unreadable samples are left out, not replaced
+                results[f"val/{name}/excluded"] = means.excluded
         return results
 
     # --- logging ------------------------------------------------------------------------------
