@@ -8,6 +8,7 @@ import pytest
 
 from mvdepth.eval import study as study_module
 from mvdepth.eval.study import RunResult, Study, comparison_table, run_study
+from mvdepth.utils.io import read_jsonl
 
 
 def test_presets_expand_to_their_grids(tmp_path):
@@ -97,7 +98,18 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
     )
     study = Study.load(preset, ["threads_per_run=1"])
     out = tmp_path / "study"
-    result = run_study(study, out, jobs=2, progress=False)
+    # Each finished run is in the record before the next one starts (one job at a time here):
+    # a study stopped halfway keeps every finished run.
+    recorded_before, train_run = [], study_module.train_run
+
+    def watched(study, run):
+        recorded_before.append(len(read_jsonl(out / "results.jsonl")))
+        return train_run(study, run)
+
+    monkeypatch.setattr(study_module, "train_run", watched)
+    result = run_study(study, out, jobs=1, progress=False)
+    # Launch order: broken (fails, no row), orbit, broken, orbit.
+    assert recorded_before == [0, 0, 1, 1] and len(read_jsonl(out / "results.jsonl")) == 2
     assert len(result["failed"]) == 2 and all("broken" in f for f in result["failed"])
     table = (out / "table.md").read_text()
     assert "### trajectory=orbit" in table and "| rope | 1 |" in table and "| prope | 1 |" in table

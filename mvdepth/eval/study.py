@@ -25,7 +25,7 @@ import os
 import subprocess
 import sys
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -293,8 +293,9 @@ def run_study(
 ) -> dict:
     """Train what is neither finished nor recorded (unless ``train`` is false: then only what
     is there is evaluated, e.g. while another process trains), evaluate every finished
-    checkpoint, record the runs in ``results`` (default ``<out>/results.jsonl``), write the
-    table and figures."""
+    checkpoint, record the runs in ``results`` (default ``<out>/results.jsonl``; each run as
+    soon as it finishes, so a study stopped halfway keeps every finished run), write the table
+    and figures."""
     from tqdm.auto import tqdm
 
     out = Path(out)
@@ -302,20 +303,29 @@ def run_study(
     runs = study.runs(out)
     recorded = read_results(results, runs, out)
     todo = [r for r in runs if not is_complete(r) and _key(r, out) not in recorded] if train else []
-    failed = []
+
+    def record(run: RunSpec) -> None:
+        files = RunDir(run.run_dir)
+        evaluate_checkpoints(files.model_files(), files.eval, items=items, units=("normalised",))
+        recorded[_key(run, out)] = collect_result(run, out, study.metric)
+        _write_results(results, recorded)
+
+    failed, fresh = [], set()
     bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc="runs", disable=not progress)
     with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-        for run, code in pool.map(lambda r: train_run(study, r), todo):
+        for future in as_completed([pool.submit(train_run, study, r) for r in todo]):
+            run, code = future.result()
             bar.update(1)
             if code:
                 failed.append(run)
                 bar.write(f"run {run.run_dir} failed (exit {code}); see its train.log")
+            else:
+                record(run)
+                fresh.add(_key(run, out))
     bar.close()
-    for run in tqdm([r for r in runs if is_complete(r)], desc="evaluating", disable=not progress):
-        files = RunDir(run.run_dir)
-        evaluate_checkpoints(files.model_files(), files.eval, items=items, units=("normalised",))
-        recorded[_key(run, out)] = collect_result(run, out, study.metric)
-    _write_results(results, recorded)
+    finished = [r for r in runs if is_complete(r) and _key(r, out) not in fresh]
+    for run in tqdm(finished, desc="evaluating", disable=not progress):
+        record(run)
     done = [recorded[_key(r, out)] for r in runs if _key(r, out) in recorded]
     figures = []
     if done:
