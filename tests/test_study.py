@@ -2,6 +2,7 @@
 
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -98,18 +99,25 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
     )
     study = Study.load(preset, ["threads_per_run=1"])
     out = tmp_path / "study"
-    # Each finished run is in the record before the next one starts (one job at a time here):
-    # a study stopped halfway keeps every finished run.
-    recorded_before, train_run = [], study_module.train_run
+    # A study stopped halfway keeps every finished run: each is recorded as it finishes.
+    train_run = study_module.train_run
 
-    def watched(study, run):
-        recorded_before.append(len(read_jsonl(out / "results.jsonl")))
-        return train_run(study, run)
+    def stopped_after_the_orbit_runs(study, run):
+        if "broken" not in str(run.run_dir):
+            return train_run(study, run)
+        deadline = time.monotonic() + 120
+        while len(read_jsonl(out / "results.jsonl")) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        raise KeyboardInterrupt  # the machine goes away after the orbit level
 
-    monkeypatch.setattr(study_module, "train_run", watched)
-    result = run_study(study, out, jobs=1, progress=False)
-    # Launch order: broken (fails, no row), orbit, broken, orbit.
-    assert recorded_before == [0, 0, 1, 1] and len(read_jsonl(out / "results.jsonl")) == 2
+    monkeypatch.setattr(study_module, "train_run", stopped_after_the_orbit_runs)
+    with pytest.raises(KeyboardInterrupt):
+        run_study(study, out, jobs=1, progress=False)
+    assert [r["run"] for r in read_jsonl(out / "results.jsonl")] == [
+        "trajectory-orbit/prope-seed0", "trajectory-orbit/rope-seed0",
+    ]  # fmt: skip
+    monkeypatch.setattr(study_module, "train_run", train_run)
+    result = run_study(study, out, jobs=2, progress=False)
     assert len(result["failed"]) == 2 and all("broken" in f for f in result["failed"])
     table = (out / "table.md").read_text()
     assert "### trajectory=orbit" in table and "| rope | 1 |" in table and "| prope | 1 |" in table
