@@ -219,3 +219,14 @@ def test_study_takes_the_training_overrides(tmp_path):
         Study.load("small_cpu", ["train.stepz=5"])
     with pytest.raises(ValueError, match="model/huge"):
         Study.load("small_cpu", ["model=huge"])
+
+
+def test_evaluation_beside_training_runs_on_one_thread():
+    import torch
+
+    from mvdepth.eval.study import torch_threads
+
+    before = torch.get_num_threads()
+    with torch_threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before

@@ -24,12 +24,14 @@ import math
 import os
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
+import torch
 from omegaconf import OmegaConf
 
 from mvdepth.config import CONFIG_DIR, apply_overrides, compose
@@ -320,7 +322,9 @@ def run_study(
                 failed.append(run)
                 bar.write(f"run {run.run_dir} failed (exit {code}); see its train.log")
             else:
-                record(run)
+                # Beside the runs still training: as many threads as one of them.
+                with torch_threads(study.threads_per_run or 1):
+                    record(run)
                 fresh.add(_key(run, out))
     bar.close()
     finished = [r for r in runs if is_complete(r) and _key(r, out) not in fresh]
@@ -340,6 +344,19 @@ def run_study(
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(comparison_table(done, study.metric))
     return {"runs": len(runs), "failed": [str(r.run_dir) for r in failed], "figures": figures}
+
+
+@contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    """torch's intra-op threads for a block. Evaluating beside training runs that already
+    fill the cores with more threads than are free makes OpenMP spin: measured 25x slower
+    (2.5 s against 0.10 s per validation sample of ``study_small`` beside two runs)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, count))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _write_results(path: Path, results: dict[str, RunResult]) -> None:
