@@ -9,7 +9,7 @@ from conftest import reprojection
 
 from mvdepth.data import build_dataset
 from mvdepth.data.sampling import sample_overlap, sample_random, sample_window
-from mvdepth.data.statistics import depth_scale_statistics
+from mvdepth.data.statistics import depth_scale_statistics, mean_relative_rotation
 from mvdepth.data.synthetic import (
     TRAJECTORIES,
     SyntheticDataset,
@@ -144,6 +144,35 @@ def test_synthetic_baseline_is_deterministic_and_varies_per_sample():
         varied["scale_oracle_l1"] / varied["mean_depth_l1"]
         < fixed["scale_oracle_l1"] / (fixed["mean_depth_l1"])
     )
+    # On an orbit the relative rotations tell the varied scale (the angle grows with the step);
+    # with a fixed step there is little scale left for them to tell.
+    assert varied["rotation_r2"] > 0.7 and varied["rotation_r2"] > fixed["rotation_r2"], varied
+    assert varied["scale_oracle_l1"] < varied["rotation_fit_l1"] < varied["median_depth_l1"]
+
+
+def test_a_truck_leaves_the_scale_to_the_images():
+    """Under a truck no view turns, so the cameras' rotations explain none of the scale."""
+    truck = SyntheticDataset(4, (28, 28), seed=3, trajectory="truck", length=12)
+    assert mean_relative_rotation(truck[0]["extrinsics"]) < 1e-6
+    stats = depth_scale_statistics(truck, range(12))
+    assert stats["log_spread"] > 0.3 and stats["rotation_r2"] < 1e-6, stats
+    # One constant for every sample: the geometric mean of the medians, near the median's L1.
+    assert stats["rotation_fit_l1"] == pytest.approx(stats["median_depth_l1"], rel=0.1)
+
+
+def test_mean_relative_rotation_by_hand():
+    turn = torch.eye(4).repeat(3, 1, 1)
+    for view, angle in ((1, 0.3), (2, 0.5)):  # about z and about x, against an identity view 0
+        c, s = math.cos(angle), math.sin(angle)
+        block = (
+            [[c, -s, 0], [s, c, 0], [0, 0, 1]] if view == 1 else [[1, 0, 0], [0, c, -s], [0, s, c]]
+        )
+        turn[view, :3, :3] = torch.tensor(block)
+    assert mean_relative_rotation(turn) == pytest.approx(0.4, abs=1e-6)
+    # Relative to view 0, whatever the world frame: the same rig in another world frame.
+    moved = turn @ torch.linalg.inv(turn[1])
+    assert moved[0, :3, :3].diagonal().sum() < 3 - 1e-3  # view 0 is no longer the identity
+    assert mean_relative_rotation(moved) == pytest.approx(0.4, abs=1e-6)
 
 
 def test_synthetic_depth_is_planar_z():

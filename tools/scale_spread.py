@@ -5,8 +5,9 @@
 
 For each trajectory and baseline range, over ``--samples`` validation samples of the study's
 views and size: the std of log(normalisation factor / mean scene depth) and the L1 of the
-camera-blind constant predictors and of an oracle that knows each sample's scale but not its
-shape (see :mod:`mvdepth.data.statistics`). A Markdown table.
+camera-blind constant predictors, of an oracle that knows each sample's scale but not its shape,
+and how much of the scale the cameras' relative rotations alone explain (R^2 and the L1 of a
+per-sample constant fitted on them; see :mod:`mvdepth.data.statistics`). A Markdown table.
 """
 
 from __future__ import annotations
@@ -50,10 +51,12 @@ def main() -> None:
                 f"{stats['log_spread']:.3f}", f"{stats['log_range']:.2f}",
                 f"{stats['mean_depth']:.3f}", f"{stats['mean_depth_l1']:.3f}",
                 f"{stats['median_depth_l1']:.3f}", f"{stats['scale_oracle_l1']:.3f}",
+                f"{stats['rotation_r2']:.2f}", f"{stats['rotation_fit_l1']:.3f}",
             ])  # fmt: skip
     headers = [
         "trajectory", "baseline", "samples", "std log(factor/depth)", "5-95% width",
-        "mean depth", "mean-depth L1", "median-depth L1", "scale-oracle L1",
+        "mean depth", "mean-depth L1", "median-depth L1", "scale-oracle L1", "rotation R^2",
+        "rotation-fit L1",
     ]  # fmt: skip
     print(markdown_table(headers, rows))
 

@@ -37,11 +37,20 @@ def depth_scale_statistics(
     - ``median_depth_l1``: the same for the median of the per-sample medians, a constant closer
       to the L1-optimal one;
     - ``scale_oracle_l1``: the L1 of predicting each sample's own median depth everywhere: what
-      knowing the scale exactly, and nothing of the scene's shape, is worth.
+      knowing the scale exactly, and nothing of the scene's shape, is worth;
+    - ``rotation_r2``: the fraction of the variance of ``log(median depth)`` over samples that a
+      least-squares line in ``log(mean rotation angle)`` explains, the angle (radians) of each
+      view's rotation relative to the first one's (from ``extrinsics (S, 4, 4)``,
+      world-to-camera). After the normalisation the translations all have length 1 on average,
+      so the relative rotations are what the cameras alone say about the scale: on an orbit
+      the angle grows with the baseline, under a dolly or truck it is 0 (R^2 = 0) and the scale
+      can only come from the images' parallax;
+    - ``rotation_fit_l1``: the L1 of predicting each sample's depth as that line's scale
+      (one constant per sample, from the cameras alone).
     """
     from tqdm.auto import tqdm
 
-    logs, depths = [], []
+    logs, depths, angles = [], [], []
     for index in tqdm(indices, desc="samples", disable=not progress):
         item = dataset[index]
         values = item["depths"][item["valid"] & (item["depths"] > 0)].double()
@@ -49,6 +58,7 @@ def depth_scale_statistics(
             continue
         logs.append(-math.log(float(values.mean())))
         depths.append(values)
+        angles.append(mean_relative_rotation(item["extrinsics"]))
     if not depths:
         raise ValueError("depth_scale_statistics: no item has a valid depth pixel")
     logs = np.array(logs)
@@ -61,6 +71,7 @@ def depth_scale_statistics(
         pairs = zip(depths, predictions, strict=True)
         return float(np.mean([float((d - p).abs().mean()) for d, p in pairs]))
 
+    rotation_r2, rotation_scales = _rotation_fit(np.array(angles), np.log(medians))
     low, high = np.percentile(logs, [5, 95])
     return {
         "samples": len(depths),
@@ -70,4 +81,31 @@ def depth_scale_statistics(
         "mean_depth_l1": l1([mean] * len(depths)),
         "median_depth_l1": l1([median] * len(depths)),
         "scale_oracle_l1": l1(medians),
+        "rotation_r2": rotation_r2,
+        "rotation_fit_l1": l1(rotation_scales),
     }
+
+
+def mean_relative_rotation(extrinsics: torch.Tensor) -> float:
+    """Mean angle in radians of views 1..S-1's rotations relative to view 0's.
+
+    ``extrinsics (S, 4, 4)`` world-to-camera; 0 for a single view.
+    """
+    rotations = extrinsics[:, :3, :3].double()
+    relative = rotations[1:] @ rotations[0].T
+    if len(relative) == 0:
+        return 0.0
+    cosine = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
+    return float(torch.arccos(cosine).mean())
+
+
+def _rotation_fit(angles: np.ndarray, log_medians: np.ndarray) -> tuple[float, list[float]]:
+    """R^2 and per-sample scales of the least-squares line log(median) ~ log(angle)."""
+    # 1e-3 rad keeps log finite for views that do not turn (dolly, truck: every angle ~ 0).
+    features = np.stack([np.ones_like(angles), np.log(angles + 1e-3)], axis=1)
+    coefficients, *_ = np.linalg.lstsq(features, log_medians, rcond=None)
+    fitted = features @ coefficients
+    variance = float(np.sum((log_medians - log_medians.mean()) ** 2))
+    residual = float(np.sum((log_medians - fitted) ** 2))
+    r2 = 1.0 - residual / variance if variance > 0 else 0.0
+    return max(r2, 0.0), [float(v) for v in np.exp(fitted)]
