@@ -9,6 +9,8 @@ A run directory (``run_dir``, written by :mod:`mvdepth.train.trainer`) holds
 - ``model.safetensors``: all weights, written when the run finishes (a run is complete when
   this file exists);
 - ``metrics.jsonl``: one JSON object per log or validation event, each step once;
+- ``machines.jsonl``: the machine of each start (``step`` it started from and
+  :func:`mvdepth.utils.machine.machine_info`): a run resumed elsewhere has one row per machine;
 - ``curves.png``, ``tensorboard/``, ``eval/`` (the tables of ``mvdepth-eval``).
 
 Resuming (``resume=auto``) continues the newest checkpoint only when the requested config
@@ -29,7 +31,8 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from mvdepth.utils.io import atomic_path, read_jsonl, write_text_atomic
+from mvdepth.utils.io import append_jsonl, atomic_path, read_jsonl, write_text_atomic
+from mvdepth.utils.machine import machine_info
 
 _CHECKPOINT = re.compile(r"checkpoint-(\d+)\.pt$")
 
@@ -79,6 +82,10 @@ class RunDir:
         return self.root / "metrics.jsonl"
 
     @property
+    def machines(self) -> Path:
+        return self.root / "machines.jsonl"
+
+    @property
     def curves(self) -> Path:
         return self.root / "curves.png"
 
@@ -94,6 +101,14 @@ class RunDir:
     def complete(self) -> bool:
         """The run finished: its final weights exist."""
         return self.model.is_file()
+
+    def record_machine(self, step: int, device: torch.device | str = "cpu") -> None:
+        """Append where the run (re)starts: ``step`` and the machine's description."""
+        append_jsonl(self.machines, [{"step": step, **machine_info(device)}])
+
+    def read_machines(self) -> list[dict]:
+        """The rows of :meth:`record_machine`, oldest first ([] for runs from before it)."""
+        return read_jsonl(self.machines) if self.machines.is_file() else []
 
     def list_checkpoints(self) -> list[Path]:
         return list_checkpoints(self.checkpoints)

@@ -10,6 +10,7 @@ import pytest
 from mvdepth.eval import study as study_module
 from mvdepth.eval.study import RunResult, Study, comparison_table, run_study
 from mvdepth.utils.io import read_jsonl
+from mvdepth.utils.machine import cpu_name
 
 
 def test_presets_expand_to_their_grids(tmp_path):
@@ -81,6 +82,23 @@ def test_comparison_table_by_hand():
         in table
     )
     assert f"-0.4000 (t = {t:+.1f})" in table
+    assert "Trained on" not in table  # rows from before runs recorded their machine
+
+
+def test_a_table_names_the_machines_its_runs_trained_on():
+    runs = [fake_result("rope", seed, [1.0, 0.9, 0.8]) for seed in range(4)]
+    runs[0].machines = [{"step": 0, "cpu": "EPYC"}]
+    runs[1].machines = [{"step": 0, "cpu": "Xeon"}]
+    runs[2].machines = [{"step": 0, "cpu": "EPYC"}, {"step": 200, "cpu": "Xeon"}]  # resumed
+    table = comparison_table(runs)
+    assert (
+        "Trained on: EPYC (1 run), Xeon (1 run), EPYC + Xeon (1 run), not recorded (1 run)" in table
+    )
+    # A round trip through the results file keeps them; old rows read as "not recorded".
+    assert RunResult.from_json(runs[2].to_json()).machines == runs[2].machines
+    old = runs[3].to_json()
+    del old["machines"]
+    assert RunResult.from_json(old).machines == []
 
 
 def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
@@ -147,6 +165,10 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
         "trajectory-orbit/rope-seed0",
     ]
     assert rows[1]["scores"][-1][0] == 2 and "val" not in rows[1]["settings"][0]
+    # Each row says where its run trained; the table says it too.
+    assert [m["step"] for m in rows[1]["machines"]] == [0]
+    assert rows[1]["machines"][0]["cpu"] == cpu_name() and rows[1]["machines"][0]["torch"]
+    assert f"Trained on: {cpu_name()} (2 runs)" in table
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     moved = elsewhere / "results.jsonl"

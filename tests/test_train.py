@@ -19,6 +19,7 @@ from mvdepth.config import CONFIG_DIR
 from mvdepth.pe import ENCODINGS
 from mvdepth.runs import (
     ResumeMismatchError,
+    RunDir,
     config_differences,
     drop_metrics_after,
     list_checkpoints,
@@ -27,6 +28,7 @@ from mvdepth.runs import (
 )
 from mvdepth.train import DepthLoss, gradient_loss, lr_multiplier, multi_scale_gradient_loss
 from mvdepth.train.trainer import NonFiniteError, Trainer, resolve_precision
+from mvdepth.utils.machine import cpu_name
 
 ROOT = Path(__file__).parents[1]
 
@@ -192,6 +194,10 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path):
     a, b = weights(straight), weights(resumed)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert (tmp_path / "a" / "model.safetensors").is_file()
+    # Each start records its machine: the resumed run has two rows, from steps 0 and 3.
+    machines = RunDir(tmp_path / "b").read_machines()
+    assert [m["step"] for m in machines] == [0, 3] and machines[0]["cpu"] == cpu_name()
+    assert [m["step"] for m in RunDir(tmp_path / "a").read_machines()] == [0]
 
 
 def test_resume_refuses_a_config_that_trains_something_else(tmp_path):

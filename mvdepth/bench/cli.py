@@ -35,11 +35,11 @@ import torch
 
 from mvdepth.bench.attention import ATTENTION_PRESETS, attention_table, bench_attention
 from mvdepth.bench.data import SOURCES, bench_data, data_table
-from mvdepth.bench.measure import machine_info
 from mvdepth.bench.model import bench_model, model_table
 from mvdepth.bench.predict import bench_predict, predict_table
 from mvdepth.pe import ENCODINGS
 from mvdepth.utils.io import write_text_atomic
+from mvdepth.utils.machine import machine_info
 from mvdepth.utils.markdown import markdown_table
 
 SUITES = ("model", "attention", "data", "predict")

@@ -1,4 +1,4 @@
-"""Timing, peak memory and machine description for the benchmarks.
+"""Timing and peak memory for the benchmarks (the machine: :mod:`mvdepth.utils.machine`).
 
 Timing: medians of repeated calls after warm-up, synchronised on CUDA. Peak memory: CUDA's
 allocator statistics, and on the CPU the exact allocation stream of the PyTorch profiler
@@ -8,8 +8,6 @@ and an ``N x N`` buffer cannot hide in the allocator's pool.
 
 from __future__ import annotations
 
-import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -72,38 +70,6 @@ def time_call(
             torch.cuda.synchronize(device)
         times.append(time.perf_counter() - start)
     return statistics.median(times)
-
-
-def device_description(device: torch.device) -> str:
-    """E.g. ``cpu (x86_64, 2 threads)`` or ``cuda (NVIDIA H100 80GB HBM3)``."""
-    if device.type == "cuda":
-        return f"cuda ({torch.cuda.get_device_name(device)})"
-    chip = platform.processor() or platform.machine()
-    return f"cpu ({chip}, {torch.get_num_threads()} threads)"
-
-
-def machine_info(device: torch.device | str = "cpu") -> dict:
-    """What a benchmark table must say about where it ran."""
-    device = torch.device(device)
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
-    except (OSError, StopIteration):
-        pass
-    info = {
-        "device": device_description(device),
-        "cpu": cpu,
-        "cpu_cores": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "platform": platform.platform(),
-    }
-    if device.type == "cuda":
-        info["cuda"] = torch.version.cuda
-        info["gpu"] = torch.cuda.get_device_name(device)
-    return info
 
 
 def random_cameras(

@@ -24,6 +24,7 @@ import math
 import os
 import subprocess
 import sys
+from collections import Counter
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
@@ -75,7 +76,9 @@ class RunResult:
     ``run``: the run folder relative to the study folder; ``settings``: its overrides but the
     run directory; ``scores``: ``{step: metric}`` of its evaluated checkpoints (the final
     weights at the last step); ``curves``: the trainer's validation curves as
-    :class:`mvdepth.eval.curves.Run` holds them, ``{dataset: {metric: (steps, values)}}``."""
+    :class:`mvdepth.eval.curves.Run` holds them, ``{dataset: {metric: (steps, values)}}``;
+    ``machines``: where it trained (:meth:`mvdepth.runs.RunDir.read_machines`; [] in rows of
+    runs from before runs recorded it)."""
 
     run: str
     pe: str
@@ -86,6 +89,7 @@ class RunResult:
     metric: str
     scores: dict[int, float]
     curves: dict[str, dict[str, tuple[list[float], list[float]]]]
+    machines: list[dict] = field(default_factory=list)
 
     @property
     def group(self) -> str:
@@ -262,7 +266,7 @@ def collect_result(run: RunSpec, out: Path, metric: str) -> RunResult:
     }
     return RunResult(
         _key(run, out), run.pe, run.seed, run.levels, run.settings, loaded.name, metric,
-        _scores(run.run_dir, metric), curves,
+        _scores(run.run_dir, metric), curves, RunDir(run.run_dir).read_machines(),
     )  # fmt: skip
 
 
@@ -412,7 +416,26 @@ def comparison_table(runs: list[RunResult], metric: str = "l1") -> str:
             *(f"final vs {name}" for name in REFERENCES),
         ]  # fmt: skip
         lines += [f"### {group}\n", markdown_table(headers, rows), ""]
+        if note := _trained_on(members):
+            lines += [note, ""]
     return "\n".join(lines)
+
+
+def _trained_on(runs: list[RunResult]) -> str:
+    """``Trained on: <processor> (8 runs), not recorded (4 runs)``, or "" where no run says.
+
+    The same run on two processors diverges after a few hundred steps (their floating-point
+    results differ in the last digits), so a table says when its runs come from several."""
+    counts = Counter(
+        " + ".join(dict.fromkeys(m.get("gpu") or m.get("cpu", "?") for m in r.machines))
+        or "not recorded"
+        for r in runs
+    )
+    if set(counts) == {"not recorded"}:
+        return ""
+    return "Trained on: " + ", ".join(
+        f"{name} ({count} run{'s' if count > 1 else ''})" for name, count in counts.items()
+    )
 
 
 def _versus(values: dict[int, float], reference: dict[int, float] | None) -> str:

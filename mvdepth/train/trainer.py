@@ -181,6 +181,7 @@ class Trainer:
         if self.main:
             self.run_dir.root.mkdir(parents=True, exist_ok=True)
             self.run_dir.config.write_text(OmegaConf.to_yaml(cfg, resolve=True))
+            self.run_dir.record_machine(self.step, self.accelerator.device)
 
     # --- state ------------------------------------------------------------------------------
 
