@@ -83,6 +83,12 @@ def test_comparison_table_by_hand():
     )
     assert f"-0.4000 (t = {t:+.1f})" in table
     assert "Trained on" not in table  # rows from before runs recorded their machine
+    # Other references: the grid's names for them (an ablation grid's PRoPE, say).
+    renamed = [RunResult(**{**vars(r), "pe": {"prope": "qk_P+2D__vo_P+2D"}.get(r.pe, r.pe)})
+               for r in runs]  # fmt: skip
+    table = comparison_table(renamed, references=["qk_P+2D__vo_P+2D"])
+    assert "| final vs qk_P+2D__vo_P+2D |" in table and "final vs rope" not in table
+    assert f"+0.4000 (t = {-t:+.1f})" in table  # rope against it
 
 
 def test_a_table_names_the_machines_its_runs_trained_on():
@@ -252,3 +258,22 @@ def test_evaluation_beside_training_runs_on_one_thread():
     with torch_threads(1):
         assert torch.get_num_threads() == 1
     assert torch.get_num_threads() == before
+
+
+@pytest.mark.parametrize(
+    "preset, roles",
+    [("ablation_qk_vo", ["rope", "prope"]), ("ablation_vo_camera", ["prope", None])],
+)
+def test_ablation_grids_compare_with_their_runs_of_rope_and_prope(preset, roles):
+    """A grid's references are its own runs of those encodings, stream for stream."""
+    import dataclasses
+
+    from mvdepth.pe import resolve_encoding
+
+    study = Study.load(preset)
+    specs = {pe["name"]: resolve_encoding(pe) for pe in study.pes}
+    for reference, role in zip(study.references, roles, strict=True):
+        assert reference in specs
+        if role is not None:
+            same = dataclasses.replace(specs[reference], name=role)
+            assert same == resolve_encoding(role), (reference, role)

@@ -14,6 +14,10 @@ curves, a few kilobytes) is kept as one row of a results file (``<out>/results.j
 another is named, e.g. one committed beside the study's write-up). A run with a row there counts
 as done even when its folder is gone, so a study spans sessions and machines by carrying that
 file alone; a row whose overrides differ from the preset's is refused, never reused.
+
+The table compares every encoding with the preset's ``references``, paired by seed: ``rope``
+and ``prope`` unless the preset names the runs of its grid that are them (an ablation grid calls
+PRoPE ``qk_P+2D__vo_P+2D``).
 """
 
 from __future__ import annotations
@@ -123,6 +127,11 @@ class RunResult:
         return Run(Path(self.run), self.pe, self.seed, self.name, curves)
 
 
+REFERENCES = ("rope", "prope")
+"""The encodings every other one is compared with, paired by seed: VGGT's RoPE (is the camera
+worth having?) and PRoPE (is the decoupling worth having?)."""
+
+
 @dataclass
 class Study:
     """A parsed study preset (see the module docstring)."""
@@ -138,6 +147,9 @@ class Study:
     ema: float = 0.95  # curve smoothing per ``ema_per`` iterations (the paper: 0.95 per 1k)
     ema_per: int = 1000
     threads_per_run: int | None = None
+    # The encodings every other one is compared with, paired by seed: names of this grid's
+    # PEs (an ablation grid names PRoPE's streams qk_P+2D__vo_P+2D, say).
+    references: list[str] = field(default_factory=lambda: list(REFERENCES))
 
     @classmethod
     def load(cls, preset: str | Path, overrides: Sequence[str] = ()) -> Study:
@@ -346,7 +358,7 @@ def run_study(
             members, out=stem, metric=study.metric, ema=study.ema, ema_per=study.ema_per
         )
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table.md").write_text(comparison_table(done, study.metric))
+    (out / "table.md").write_text(comparison_table(done, study.metric, study.references))
     return {"runs": len(runs), "failed": [str(r.run_dir) for r in failed], "figures": figures}
 
 
@@ -372,15 +384,12 @@ def _write_results(path: Path, results: dict[str, RunResult]) -> None:
     write_text_atomic(path, "".join(json.dumps(rows[key]) + "\n" for key in sorted(rows)))
 
 
-REFERENCES = ("rope", "prope")
-"""The encodings every other one is compared with, paired by seed: VGGT's RoPE (is the camera
-worth having?) and PRoPE (is the decoupling worth having?)."""
-
-
-def comparison_table(runs: list[RunResult], metric: str = "l1") -> str:
+def comparison_table(
+    runs: list[RunResult], metric: str = "l1", references: Sequence[str] = REFERENCES
+) -> str:
     """Markdown: per factor level, per PE, mean +- std over seeds at the final step and at
     the best step (lowest mean over seeds), and the final difference to each of
-    :data:`REFERENCES` (paired by seed, with its t)."""
+    ``references`` (PE names, default :data:`REFERENCES`; paired by seed, with its t)."""
     lines = []
     for group in dict.fromkeys(r.group for r in runs):
         members = [r for r in runs if r.group == group]
@@ -393,9 +402,9 @@ def comparison_table(runs: list[RunResult], metric: str = "l1") -> str:
                 values = np.array([[c[s] for s in steps] for c in curves.values()])
                 stats[pe] = (steps, values, list(curves))
         # Final values of the references by seed: differences are paired on common seeds.
-        references = {
+        paired = {
             name: dict(zip(stats[name][2], stats[name][1][:, -1], strict=True))
-            for name in REFERENCES
+            for name in references
             if name in stats
         }
         rows = []
@@ -405,7 +414,7 @@ def comparison_table(runs: list[RunResult], metric: str = "l1") -> str:
             best = int(np.argmin(mean))
             finals = dict(zip(seeds, values[:, -1], strict=True))
             versus = [
-                "-" if pe == name else _versus(finals, references.get(name)) for name in REFERENCES
+                "-" if pe == name else _versus(finals, paired.get(name)) for name in references
             ]
             rows.append([
                 pe, len(values), f"{mean[-1]:.4f} ± {std[-1]:.4f}",
@@ -413,7 +422,7 @@ def comparison_table(runs: list[RunResult], metric: str = "l1") -> str:
             ])  # fmt: skip
         headers = [
             "PE", "seeds", f"final {metric}", f"best {metric}", "best step",
-            *(f"final vs {name}" for name in REFERENCES),
+            *(f"final vs {name}" for name in references),
         ]  # fmt: skip
         lines += [f"### {group}\n", markdown_table(headers, rows), ""]
         if note := _trained_on(members):

@@ -20,4 +20,6 @@ pes:
   - {name: 'qk_P+2D__vo_P', qk: 'P+2D', vo: 'P'}
   - {name: 'qk_P+2D__vo_P+2D', qk: 'P+2D', vo: 'P+2D'}
 seeds: [0, 1, 2]
+# rope and prope under their stream names (qk 2D, vo none is VGGT's RoPE; P+2D on both, PRoPE).
+references: [qk_2D__vo_none, qk_P+2D__vo_P+2D]
 metric: l1

@@ -14,4 +14,6 @@ pes:
   - {name: 'vo_2D', qk: 'P+2D', vo: '2D'}
   - {name: 'vo_none', qk: 'P+2D', vo: 'none'}
 seeds: [0, 1, 2]
+# vo_KRt is PRoPE (P+2D on both streams); vo_2D is Table 3's None (no camera in vo). No rope here.
+references: [vo_KRt, vo_2D]
 metric: l1
