@@ -419,7 +419,11 @@ def test_gradcheck(encoding):
             num_special_tokens=1,
         )
 
-    assert torch.autograd.gradcheck(fn, (q, k, v, translation, focal), eps=1e-6, atol=1e-6)
+    # fast_mode: the Jacobian checked along random directions (a wrong gradient fails with
+    # probability 1), not entry by entry: a second per encoding instead of five or more.
+    assert torch.autograd.gradcheck(
+        fn, (q, k, v, translation, focal), eps=1e-6, atol=1e-6, fast_mode=True
+    )
 
 
 @pytest.mark.parametrize("encoding", ENCODINGS)

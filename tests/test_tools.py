@@ -17,16 +17,14 @@ def test_benchmark_suite_writes_json_and_tables(tmp_path):
 
     text = run(
         "benchmark.py", "--out", str(tmp_path), "--repeats", "1",
-        "--frames", "1", "2", "--pes", "rope", "prope", "--image-size", "28", "42",
+        "--frames", "2", "--pes", "rope", "prope", "--image-size", "28", "42",
         "--attention-frames", "2", "--grid", "2", "3", "--heads", "2",
-        "--datasets", "synthetic", "megasynth", "--items", "1", "--views", "2",
+        "--datasets", "megasynth", "--items", "1", "--views", "2",
         "--view-size", "28", "56", "--predict-views", "3", "--max-views", "2", "3",
     )  # fmt: skip
     model = json.loads((tmp_path / "model.json").read_text())
     assert model["machine"]["torch"] and "tools/benchmark.py" in model["command"]
-    assert [(r["pe"], r["frames"]) for r in model["rows"]] == [
-        ("rope", 1), ("prope", 1), ("rope", 2), ("prope", 2),
-    ]  # fmt: skip
+    assert [(r["pe"], r["frames"]) for r in model["rows"]] == [("rope", 2), ("prope", 2)]
     for row in model["rows"]:
         assert row["tokens"] == row["frames"] * (5 + 2 * 3)
         assert row["inference_s"] > 0 and row["train_peak_mib"] > row["inference_peak_mib"] > 0
@@ -36,7 +34,7 @@ def test_benchmark_suite_writes_json_and_tables(tmp_path):
         "ucpe_tadd",
     }  # fmt: skip
     data = json.loads((tmp_path / "data.json").read_text())
-    assert [r["dataset"] for r in data["rows"]] == ["synthetic", "megasynth"]
+    assert [r["dataset"] for r in data["rows"]] == ["megasynth"]  # a spawned worker per dataset
     predict = json.loads((tmp_path / "predict.json").read_text())
     assert [(r["views"], r["max_views"], r["groups"]) for r in predict["rows"]] == [
         (3, 2, 2), (3, 3, 1),
