@@ -91,10 +91,10 @@ def mean_relative_rotation(extrinsics: torch.Tensor) -> float:
 
     ``extrinsics (S, 4, 4)`` world-to-camera; 0 for a single view.
     """
+    if len(extrinsics) < 2:
+        return 0.0
     rotations = extrinsics[:, :3, :3].double()
     relative = rotations[1:] @ rotations[0].T
-    if len(relative) == 0:
-        return 0.0
     cosine = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
     return float(torch.arccos(cosine).mean())
 

@@ -147,8 +147,7 @@ class Study:
     ema: float = 0.95  # curve smoothing per ``ema_per`` iterations (the paper: 0.95 per 1k)
     ema_per: int = 1000
     threads_per_run: int | None = None
-    # The encodings every other one is compared with, paired by seed: names of this grid's
-    # PEs (an ablation grid names PRoPE's streams qk_P+2D__vo_P+2D, say).
+    # :data:`REFERENCES` under this grid's names (an ablation grid's qk_P+2D__vo_P+2D, say).
     references: list[str] = field(default_factory=lambda: list(REFERENCES))
 
     @classmethod
