@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from mvdepth.eval import study as study_module
-from mvdepth.eval.study import RunResult, Study, comparison_table, run_study
+from mvdepth.eval.study import (
+    RunResult,
+    Study,
+    check_design,
+    comparison_table,
+    factorial_effects,
+    run_study,
+)
 from mvdepth.utils.io import read_jsonl
 from mvdepth.utils.machine import cpu_name
 
@@ -89,6 +96,64 @@ def test_comparison_table_by_hand():
     table = comparison_table(renamed, references=["qk_P+2D__vo_P+2D"])
     assert "| final vs qk_P+2D__vo_P+2D |" in table and "final vs rope" not in table
     assert f"+0.4000 (t = {-t:+.1f})" in table  # rope against it
+
+
+def test_factorial_effects_by_hand():
+    design = {"none": [], "A": ["A"], "B": ["B"], "AB": ["A", "B"]}
+    finals = {  # seed -> final L1 per encoding; seed 2 lacks AB, so it does not count
+        0: {"none": 1.0, "A": 0.8, "B": 0.9, "AB": 0.5},
+        1: {"none": 1.2, "A": 0.9, "B": 1.0, "AB": 0.9},
+        2: {"none": 1.0, "A": 0.8, "B": 0.9},
+    }
+    runs = [
+        fake_result(pe, seed, [2.0, 1.5, value])
+        for seed, values in finals.items()
+        for pe, value in values.items()
+    ]
+    runs.append(fake_result("other", 0, [1.0, 1.0, 0.1]))  # outside the design: ignored
+    table = factorial_effects(runs, design)
+    assert "| effect on final l1 | seed 0 | seed 1 | mean (paired t) |" in table
+    assert "seed 2" not in table
+    # A: mean(A, AB) - mean(none, B); A x B: mean(none, AB) - mean(A, B).
+    a = np.array([0.65 - 0.95, 0.9 - 1.1])
+    b = np.array([0.7 - 0.9, 0.95 - 1.05])
+    ab = np.array([0.75 - 0.85, 1.05 - 0.95])
+    for name, effect in (("A", a), ("B", b), ("A x B", ab)):
+        t = effect.mean() / (effect.std(ddof=1) / math.sqrt(2))
+        cells = " | ".join(f"{e:+.4f}" for e in effect)
+        assert f"| {name} | {cells} | {effect.mean():+.4f} (t = {t:+.1f}) |" in table, name
+    # An additive grid (each part subtracts a fixed amount) has no interaction.
+    additive = [fake_result(pe, 0, [2.0, 1.5, 1.0 - 0.3 * ("A" in pe) - 0.2 * ("B" in pe)])
+                for pe in design]  # fmt: skip
+    assert "| A x B | +0.0000 | +0.0000 |" in factorial_effects(additive, design)
+    assert factorial_effects(runs[:3], design) == ""  # no seed complete yet
+
+
+def test_a_design_must_be_a_full_factorial():
+    check_design({"none": [], "A": ["A"], "B": ["B"], "AB": ["B", "A"]})
+    with pytest.raises(ValueError, match=r"not a full factorial in \['A', 'B'\]: 3 encodings"):
+        check_design({"none": [], "A": ["A"], "AB": ["A", "B"]})
+    with pytest.raises(ValueError, match="repeated"):
+        check_design({"none": [], "A": ["A"], "A2": ["A"], "AB": ["A", "B"]})
+    with pytest.raises(ValueError, match="design"):
+        Study.load("ablation_vo_camera", ["design={vo_KRt: [K], vo_R: [R]}"])
+
+
+@pytest.mark.parametrize("preset", ["ablation_qk_vo", "ablation_vo_camera"])
+def test_ablation_designs_name_the_parts_of_their_streams(preset):
+    """Each encoding's declared parts are the ones its qk and vo specs switch on."""
+    study = Study.load(preset)
+    specs = {pe["name"]: pe for pe in study.pes}
+    assert set(study.design) <= set(specs)
+    for name, parts in study.design.items():
+        qk, vo = specs[name]["qk"], specs[name]["vo"]
+        if preset == "ablation_qk_vo":
+            expected = {f"{stream} {p}" for stream, spec in (("qk", qk), ("vo", vo))
+                        for p in spec.split("+") if p != "none"}  # fmt: skip
+        else:  # qk P+2D throughout; vo the camera letters of "<letters>+2D"
+            assert qk == "P+2D" and vo.endswith("2D")
+            expected = set(vo.removesuffix("2D").removesuffix("+"))
+        assert set(parts) == expected, name
 
 
 def test_a_table_names_the_machines_its_runs_trained_on():

@@ -17,7 +17,9 @@ file alone; a row whose overrides differ from the preset's is refused, never reu
 
 The table compares every encoding with the preset's ``references``, paired by seed: ``rope``
 and ``prope`` unless the preset names the runs of its grid that are them (an ablation grid calls
-PRoPE ``qk_P+2D__vo_P+2D``).
+PRoPE ``qk_P+2D__vo_P+2D``). A grid that is a two-level factorial (the ablations: each stream
+part in or out) declares it as ``design``, and the table adds each part's main effect and each
+pair's interaction (:func:`factorial_effects`).
 """
 
 from __future__ import annotations
@@ -149,6 +151,13 @@ class Study:
     threads_per_run: int | None = None
     # :data:`REFERENCES` under this grid's names (an ablation grid's qk_P+2D__vo_P+2D, say).
     references: list[str] = field(default_factory=lambda: list(REFERENCES))
+    # A two-level factorial over the grid's encodings, {pe: [its parts]}, for the table of main
+    # effects and interactions (:func:`factorial_effects`); {} for none.
+    design: dict[str, list[str]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.design:
+            check_design(self.design)
 
     @classmethod
     def load(cls, preset: str | Path, overrides: Sequence[str] = ()) -> Study:
@@ -357,7 +366,10 @@ def run_study(
             members, out=stem, metric=study.metric, ema=study.ema, ema_per=study.ema_per
         )
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table.md").write_text(comparison_table(done, study.metric, study.references))
+    table = comparison_table(done, study.metric, study.references)
+    if study.design:
+        table += "\n" + factorial_effects(done, study.design, study.metric)
+    (out / "table.md").write_text(table)
     return {"runs": len(runs), "failed": [str(r.run_dir) for r in failed], "figures": figures}
 
 
@@ -429,6 +441,66 @@ def comparison_table(
     return "\n".join(lines)
 
 
+def check_design(design: dict[str, list[str]]) -> None:
+    """Raise unless ``design`` ({pe: [its parts]}) is a full two-level factorial: each subset
+    of its parts is the parts of exactly one encoding (else main effects are confounded)."""
+    parts = list(dict.fromkeys(p for ps in design.values() for p in ps))
+    subsets = Counter(frozenset(ps) for ps in design.values())
+    repeated = [sorted(s) for s, n in subsets.items() if n > 1]
+    if repeated or len(subsets) != 2 ** len(parts):
+        raise ValueError(
+            f"design: not a full factorial in {parts}: {len(design)} encodings for "
+            f"{2 ** len(parts)} subsets" + (f", repeated {repeated}" if repeated else "")
+        )
+
+
+def factorial_effects(
+    runs: list[RunResult], design: dict[str, list[str]], metric: str = "l1"
+) -> str:
+    """Markdown: per factor level, the main effect of each part of a two-level factorial
+    ``design`` ({pe: [its parts]}, see :func:`check_design`) and of each pair's interaction on
+    the final ``metric``, per seed and over seeds (mean and paired t).
+
+    The usual +-1 contrasts: a part's main effect is the mean over the encodings with it minus
+    the mean over those without; the interaction of A and B the mean over the encodings with
+    both or neither minus the mean over those with one, so an additive grid has interactions 0
+    and a positive one means A and B together are worse (for a lower-is-better ``metric``)
+    than their separate effects add up to. Each effect averages half the grid against the other
+    half, so it resolves smaller effects than one pair of encodings does. Only seeds on which
+    every encoding of the design has finished count."""
+    parts = list(dict.fromkeys(p for ps in design.values() for p in ps))
+    contrasts = [(p, {pe: 1 if p in ps else -1 for pe, ps in design.items()}) for p in parts]
+    contrasts += [
+        (f"{a} x {b}", {pe: signs_a[pe] * signs_b[pe] for pe in design})
+        for (a, signs_a), (b, signs_b) in itertools.combinations(contrasts, 2)
+    ]
+    lines = []
+    for group in dict.fromkeys(r.group for r in runs):
+        finals = {
+            (r.pe, r.seed): r.scores[max(r.scores)]
+            for r in runs
+            if r.group == group and r.pe in design and r.scores
+        }
+        seeds = sorted({s for _, s in finals if all((pe, s) in finals for pe in design)})
+        if not seeds:
+            continue
+        rows = []
+        for name, signs in contrasts:
+            effects = np.array([
+                np.mean([finals[pe, s] for pe in design if signs[pe] > 0])
+                - np.mean([finals[pe, s] for pe in design if signs[pe] < 0])
+                for s in seeds
+            ])  # fmt: skip
+            rows.append([name, *(f"{e:+.4f}" for e in effects), _mean_t(effects)])
+        headers = ["effect on final " + metric, *(f"seed {s}" for s in seeds), "mean (paired t)"]
+        lines += [
+            f"### {group}: factorial effects ({len(design)} encodings, parts {', '.join(parts)})\n",
+            markdown_table(headers, rows),
+            "",
+        ]
+    return "\n".join(lines)
+
+
 def _trained_on(runs: list[RunResult]) -> str:
     """``Trained on: <processor> (8 runs), not recorded (4 runs)``, or "" where no run says.
 
@@ -456,8 +528,14 @@ def _versus(values: dict[int, float], reference: dict[int, float] | None) -> str
         return "-"
     diff = np.array([values[seed] - reference[seed] for seed in common])
     note = f" [{len(common)} seeds]" if len(common) < len(values) else ""
+    return _mean_t(diff) + note
+
+
+def _mean_t(diff: np.ndarray) -> str:
+    """``+0.1234 (t = -5.6)``: the mean of paired differences and its one-sample t (the mean
+    alone for one pair)."""
     if len(diff) < 2:
-        return f"{diff.mean():+.4f}{note}"
+        return f"{diff.mean():+.4f}"
     spread = diff.std(ddof=1) / math.sqrt(len(diff))
     t = diff.mean() / spread if spread > 0 else math.copysign(math.inf, diff.mean())
-    return f"{diff.mean():+.4f} (t = {t:+.1f}){note}"
+    return f"{diff.mean():+.4f} (t = {t:+.1f})"

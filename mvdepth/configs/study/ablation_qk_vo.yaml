@@ -23,3 +23,22 @@ seeds: [0, 1, 2]
 # rope and prope under their stream names (qk 2D, vo none is VGGT's RoPE; P+2D on both, PRoPE).
 references: [qk_2D__vo_none, qk_P+2D__vo_P+2D]
 metric: l1
+# The grid is a 2^4 factorial: P and 2D in qk, P and 2D in vo, each in or out; the table adds
+# each one's main effect and each pair's interaction.
+design:
+  'qk_none__vo_none': []
+  'qk_none__vo_2D': ['vo 2D']
+  'qk_none__vo_P': ['vo P']
+  'qk_none__vo_P+2D': ['vo P', 'vo 2D']
+  'qk_2D__vo_none': ['qk 2D']
+  'qk_2D__vo_2D': ['qk 2D', 'vo 2D']
+  'qk_2D__vo_P': ['qk 2D', 'vo P']
+  'qk_2D__vo_P+2D': ['qk 2D', 'vo P', 'vo 2D']
+  'qk_P__vo_none': ['qk P']
+  'qk_P__vo_2D': ['qk P', 'vo 2D']
+  'qk_P__vo_P': ['qk P', 'vo P']
+  'qk_P__vo_P+2D': ['qk P', 'vo P', 'vo 2D']
+  'qk_P+2D__vo_none': ['qk P', 'qk 2D']
+  'qk_P+2D__vo_2D': ['qk P', 'qk 2D', 'vo 2D']
+  'qk_P+2D__vo_P': ['qk P', 'qk 2D', 'vo P']
+  'qk_P+2D__vo_P+2D': ['qk P', 'qk 2D', 'vo P', 'vo 2D']
