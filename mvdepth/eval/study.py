@@ -465,9 +465,8 @@ def factorial_effects(
     the mean over those without; the interaction of A and B the mean over the encodings with
     both or neither minus the mean over those with one, so an additive grid has interactions 0
     and a positive one means A and B together are worse (for a lower-is-better ``metric``)
-    than their separate effects add up to. Each effect averages half the grid against the other
-    half, so it resolves smaller effects than one pair of encodings does. Only seeds on which
-    every encoding of the design has finished count."""
+    than their separate effects add up to. Only seeds on which every encoding of the design
+    has finished count."""
     parts = list(dict.fromkeys(p for ps in design.values() for p in ps))
     contrasts = [(p, {pe: 1 if p in ps else -1 for pe, ps in design.items()}) for p in parts]
     contrasts += [
