@@ -13,6 +13,7 @@ from mvdepth.eval.curves import (
     ema,
     load_runs,
     mean_depth_floor,
+    pe_colours,
     plot_pe_curves,
     summary_table,
 )
@@ -214,6 +215,20 @@ def test_plot_writes_png_and_pdf(tmp_path):
     assert (tmp_path / "one.png").is_file() and (tmp_path / "one.pdf").is_file()
     with pytest.raises(ValueError, match="no 'l1' validation rows for arkitscenes"):
         plot_pe_curves(runs, out=tmp_path / "x", datasets=["arkitscenes"])
+
+
+def test_sixteen_encodings_get_sixteen_colours_and_room_for_their_legend(tmp_path):
+    assert list(pe_colours(["a", "b"]).values()) == ["#1f77b4", "#ff7f0e"]  # tab10's first two
+    names = [f"pe{i:02d}" for i in range(16)]
+    assert len(set(pe_colours(names).values())) == 16
+    steps = [0, 100, 200]
+    runs = load_runs([write_run(tmp_path / "runs", pe, 0, val_rows(steps, [3.0, 2.0, 1.5]))
+                      for pe in names])  # fmt: skip
+    import matplotlib.image
+
+    tall = matplotlib.image.imread(plot_pe_curves(runs, out=tmp_path / "many")[0])
+    short = matplotlib.image.imread(plot_pe_curves(runs[:2], out=tmp_path / "two")[0])
+    assert tall.shape[0] > short.shape[0] == int(3.6 * 150)
 
 
 def test_mean_depth_floor_is_the_runs_last_baseline(tmp_path):

@@ -318,6 +318,16 @@ def mean_depth_floor(runs: Sequence[Run], dataset: str) -> float | None:
     return float(np.mean(last)) if last else None
 
 
+def pe_colours(pes: Sequence[str]) -> dict[str, str]:
+    """A colour per PE (hex): matplotlib's tab10 for up to 10, tab20 for up to 20 (an ablation
+    grid's 16 encodings stay distinct), repeating beyond."""
+    from matplotlib import colormaps
+    from matplotlib.colors import to_hex
+
+    palette = colormaps["tab10" if len(pes) <= 10 else "tab20"]
+    return {pe: to_hex(palette(i % palette.N)) for i, pe in enumerate(pes)}
+
+
 def plot_pe_curves(
     runs: Sequence[Run | str | Path],
     out: str | Path = "figures/pe_curves",
@@ -341,8 +351,10 @@ def plot_pe_curves(
     loaded += load_runs([r for r in runs if not isinstance(r, Run)])
     _check_unique(loaded)
     names = validation_datasets(loaded, metric, datasets)
-    colours = {pe: f"C{i % 10}" for i, pe in enumerate(sorted({r.pe for r in loaded}))}
-    fig = Figure(figsize=(4.2 * len(names) + 1.6, 3.6), layout="constrained")
+    colours = pe_colours(sorted({r.pe for r in loaded}))
+    # Tall enough for the legend (one line per PE and the mean depth) beside the panels.
+    height = max(3.6, 0.22 * (len(colours) + 2) + 0.4)
+    fig = Figure(figsize=(4.2 * len(names) + 1.6, height), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(names), squeeze=False)[0]
     baseline_drawn = False
@@ -383,6 +395,7 @@ def plot_pe_curves(
 __all__ = [
     "METRIC_LABELS",
     "Aggregate",
+    "pe_colours",
     "Run",
     "aggregate",
     "ema",
