@@ -259,6 +259,17 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
         run_study(changed, elsewhere, results=moved, progress=False)
 
 
+def test_studies_of_the_cpu_proxy_draw_unsmoothed_curves():
+    """Each run of the CPU proxy has 9 validation points in 800 steps; the paper's smoothing
+    (0.95 per 1k iterations) would draw them as a lagging running mean that ends far above the
+    final values the tables report."""
+    presets = sorted(study_module.STUDY_DIR.glob("*.yaml"))
+    proxy = [Study.load(p) for p in presets]
+    proxy = [s for s in proxy if s.experiment == "study_small"]
+    assert len(proxy) >= 6
+    assert {s.name: s.ema for s in proxy} == {s.name: 0 for s in proxy}
+
+
 def test_study_small_is_the_camera_informative_proxy(tmp_path):
     """experiment=study_small: varied baselines, at least 8 x 8 patches per view, the paper's
     frozen backbone; a few steps train it and the checkpoint resumes it."""
