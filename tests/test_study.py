@@ -263,9 +263,8 @@ def test_studies_of_the_cpu_proxy_draw_unsmoothed_curves():
     """Each run of the CPU proxy has 9 validation points in 800 steps; the paper's smoothing
     (0.95 per 1k iterations) would draw them as a lagging running mean that ends far above the
     final values the tables report."""
-    presets = sorted(study_module.STUDY_DIR.glob("*.yaml"))
-    proxy = [Study.load(p) for p in presets]
-    proxy = [s for s in proxy if s.experiment == "study_small"]
+    studies = [Study.load(p) for p in sorted(study_module.STUDY_DIR.glob("*.yaml"))]
+    proxy = [s for s in studies if s.experiment == "study_small"]
     assert len(proxy) >= 6
     assert {s.name: s.ema for s in proxy} == {s.name: 0 for s in proxy}
 
