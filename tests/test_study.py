@@ -14,6 +14,7 @@ from mvdepth.eval.study import (
     check_design,
     comparison_table,
     factorial_effects,
+    level_contrasts,
     run_study,
 )
 from mvdepth.utils.io import read_jsonl
@@ -127,6 +128,38 @@ def test_factorial_effects_by_hand():
                 for pe in design]  # fmt: skip
     assert "| A x B | +0.0000 | +0.0000 |" in factorial_effects(additive, design)
     assert factorial_effects(runs[:3], design) == ""  # no seed complete yet
+
+
+def test_level_contrasts_by_hand():
+    finals = {  # (trajectory, frame blocks, pe) -> final L1 by seed
+        ("orbit", "same", "prope"): {0: 1.0, 1: 1.2, 2: 1.1},
+        ("orbit", "rope", "prope"): {0: 0.9, 1: 1.0},  # seed 2 unfinished: not paired
+        ("orbit", "same", "tadd"): {0: 2.0},
+        ("pan", "same", "prope"): {0: 0.3, 1: 0.4},
+        ("pan", "rope", "prope"): {0: 0.35, 1: 0.5},
+    }
+    runs = [
+        fake_result(pe, seed, [5.0, 4.0, value], {"trajectory": where, "frame": level})
+        for (where, level, pe), values in finals.items()
+        for seed, value in values.items()
+    ]
+    table = level_contrasts(runs, "frame", ["same", "rope"])
+    diff = np.array([0.9 - 1.0, 1.0 - 1.2])
+    t = diff.mean() / (diff.std(ddof=1) / math.sqrt(2))
+    orbit = table.split("### frame: rope vs same, trajectory=pan")[0]
+    assert "### frame: rope vs same, trajectory=orbit" in orbit
+    assert "| PE | seeds | final l1: same | final l1: rope | rope - same (paired t) |" in orbit
+    same, rope = (
+        f"1.1000 ± {np.std([1.0, 1.2], ddof=1):.4f}",
+        f"0.9500 ± {np.std([0.9, 1.0], ddof=1):.4f}",
+    )
+    assert f"| prope | 2 | {same} | {rope} | {diff.mean():+.4f} (t = {t:+.1f}) |" in orbit
+    assert "tadd" not in table  # no run at the other level
+    pan = table.split("trajectory=pan")[1]
+    assert "| prope | 2 |" in pan and "+0.0750 (t = +3.0)" in pan  # diffs 0.05, 0.10
+    with pytest.raises(ValueError, match="contrasts: 'trajectory' is not a factor"):
+        Study.load("ablation_frame_rope", ["contrasts=[trajectory]"])
+    assert Study.load("ablation_frame_rope").contrasts == ["frame_blocks"]
 
 
 def test_a_design_must_be_a_full_factorial():

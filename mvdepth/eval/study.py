@@ -19,7 +19,8 @@ The table compares every encoding with the preset's ``references``, paired by se
 and ``prope`` unless the preset names the runs of its grid that are them (an ablation grid calls
 PRoPE ``qk_P+2D__vo_P+2D``). A grid that is a two-level factorial (the ablations: each stream
 part in or out) declares it as ``design``, and the table adds each part's main effect and each
-pair's interaction (:func:`factorial_effects`).
+pair's interaction (:func:`factorial_effects`); a factor named in ``contrasts`` gets its levels
+compared with its first, per encoding, paired by seed (:func:`level_contrasts`).
 """
 
 from __future__ import annotations
@@ -154,10 +155,19 @@ class Study:
     # A two-level factorial over the grid's encodings, {pe: [its parts]}, for the table of main
     # effects and interactions (:func:`factorial_effects`); {} for none.
     design: dict[str, list[str]] = field(default_factory=dict)
+    # Factors whose levels the table compares, each against the factor's first level, per PE
+    # and paired by seed (:func:`level_contrasts`); [] for none.
+    contrasts: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.design:
             check_design(self.design)
+        for factor in self.contrasts:
+            if len(self.factors.get(factor, {})) < 2:
+                raise ValueError(
+                    f"contrasts: {factor!r} is not a factor of two or more levels "
+                    f"(factors: {sorted(self.factors)})"
+                )
 
     @classmethod
     def load(cls, preset: str | Path, overrides: Sequence[str] = ()) -> Study:
@@ -369,6 +379,8 @@ def run_study(
     table = comparison_table(done, study.metric, study.references)
     if study.design:
         table += "\n" + factorial_effects(done, study.design, study.metric)
+    for factor in study.contrasts:
+        table += "\n" + level_contrasts(done, factor, list(study.factors[factor]), study.metric)
     (out / "table.md").write_text(table)
     return {"runs": len(runs), "failed": [str(r.run_dir) for r in failed], "figures": figures}
 
@@ -498,6 +510,51 @@ def factorial_effects(
             "",
         ]
     return "\n".join(lines)
+
+
+def level_contrasts(
+    runs: list[RunResult], factor: str, levels: Sequence[str], metric: str = "l1"
+) -> str:
+    """Markdown: each level of ``factor`` after the first against the first (``levels`` in the
+    preset's order), per PE and per combination of the other factors' levels: the final
+    ``metric`` of both (mean +- std over the seeds both have) and the difference, paired by
+    seed, with its t. Runs of one seed share their data stream, so the pairing removes the
+    seed-to-seed spread as in the comparison with the references."""
+    base, *others = levels
+    finals: dict[tuple, dict[int, float]] = {}
+    for r in runs:
+        if r.scores and factor in r.levels:
+            rest = tuple((k, v) for k, v in r.levels.items() if k != factor)
+            finals.setdefault((rest, r.pe, r.levels[factor]), {})[r.seed] = r.scores[max(r.scores)]
+    lines = []
+    for level in others:
+        for rest in dict.fromkeys(rest for rest, _, _ in finals):
+            rows = []
+            for pe in dict.fromkeys(pe for r, pe, _ in finals if r == rest):
+                a, b = finals.get((rest, pe, base), {}), finals.get((rest, pe, level), {})
+                seeds = sorted(set(a) & set(b))
+                if not seeds:
+                    continue
+                first, second = np.array([a[s] for s in seeds]), np.array([b[s] for s in seeds])
+                rows.append([pe, len(seeds), _mean_std(first), _mean_std(second),
+                             _mean_t(second - first)])  # fmt: skip
+            if rows:
+                where = "".join(f", {k}={v}" for k, v in rest)
+                headers = [
+                    "PE", "seeds", f"final {metric}: {base}", f"final {metric}: {level}",
+                    f"{level} - {base} (paired t)",
+                ]  # fmt: skip
+                lines += [
+                    f"### {factor}: {level} vs {base}{where}\n",
+                    markdown_table(headers, rows),
+                    "",
+                ]
+    return "\n".join(lines)
+
+
+def _mean_std(values: np.ndarray) -> str:
+    std = values.std(ddof=1) if len(values) > 1 else 0.0
+    return f"{values.mean():.4f} ± {std:.4f}"
 
 
 def _trained_on(runs: list[RunResult]) -> str:

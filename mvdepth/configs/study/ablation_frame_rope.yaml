@@ -10,5 +10,7 @@ factors:
   frame_blocks:
     same_pe: []
     frame_rope: [model.aggregator.frame_encoding=rope]
+references: [prope]  # no rope in this grid
 metric: l1
 ema: 0
+contrasts: [frame_blocks]  # the table adds frame_rope - same_pe per encoding, paired by seed
