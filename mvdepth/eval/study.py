@@ -432,16 +432,14 @@ def comparison_table(
         }
         rows = []
         for pe, (steps, values, seeds) in stats.items():  # values: (seeds, steps)
-            ddof = 1 if len(values) > 1 else 0
-            mean, std = values.mean(axis=0), values.std(axis=0, ddof=ddof)
-            best = int(np.argmin(mean))
+            best = int(np.argmin(values.mean(axis=0)))
             finals = dict(zip(seeds, values[:, -1], strict=True))
             versus = [
                 "-" if pe == name else _versus(finals, paired.get(name)) for name in references
             ]
             rows.append([
-                pe, len(values), f"{mean[-1]:.4f} ± {std[-1]:.4f}",
-                f"{mean[best]:.4f} ± {std[best]:.4f}", steps[best], *versus,
+                pe, len(values), _mean_std(values[:, -1]), _mean_std(values[:, best]),
+                steps[best], *versus,
             ])  # fmt: skip
         headers = [
             "PE", "seeds", f"final {metric}", f"best {metric}", "best step",
@@ -553,6 +551,7 @@ def level_contrasts(
 
 
 def _mean_std(values: np.ndarray) -> str:
+    """``1.2345 ± 0.0678``: mean and sample std over seeds (0 for one seed)."""
     std = values.std(ddof=1) if len(values) > 1 else 0.0
     return f"{values.mean():.4f} ± {std:.4f}"
 
