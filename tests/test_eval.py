@@ -229,3 +229,88 @@ def eval_cli_rows(weights, out):
     from mvdepth.eval.evaluate import evaluate_checkpoints
 
     return evaluate_checkpoints([weights], out, units=("normalised", "dataset"))
+
+
+class _Lookup(torch.nn.Module):
+    """A stand-in model that answers from a table keyed by the cameras: each item's target
+    depth times ``factor``, or the rotation line's constant scale."""
+
+    def __init__(self, answers: dict[bytes, torch.Tensor]):
+        super().__init__()
+        self.answers = answers
+
+    def forward(self, images, extrinsics, intrinsics):
+        return {"depth": self.answers[extrinsics[0].numpy().tobytes()][None]}
+
+
+def test_scale_errors_tell_the_rotation_line_from_triangulation():
+    """The two slopes on three stand-in models: one that knows each scale (0, 0), the rotation
+    line itself (1, 0) and a camera-blind constant (1, 1)."""
+    import numpy as np
+
+    from mvdepth.data.statistics import (
+        depth_scale_statistics,
+        mean_relative_rotation,
+        rotation_fit,
+    )
+    from mvdepth.data.synthetic import SyntheticDataset
+    from mvdepth.eval.scale import scale_errors
+
+    dataset = SyntheticDataset(4, (28, 28), seed=3, trajectory="orbit", length=10)
+    items = [dataset[i] for i in range(10)]
+    key = [item["extrinsics"].numpy().tobytes() for item in items]
+    medians = [float(it["depths"][it["valid"] & (it["depths"] > 0)].median()) for it in items]
+    angles = np.array([mean_relative_rotation(item["extrinsics"]) for item in items])
+    _, line = rotation_fit(angles, np.log(medians))
+
+    def constants(values):
+        pairs = zip(key, items, values, strict=True)
+        return _Lookup({k: torch.full_like(it["depths"], v) for k, it, v in pairs})
+
+    # Each scene's depth, 1.5x too far: a constant log error, the shape exact.
+    far = {k: 1.5 * it["depths"] for k, it in zip(key, items, strict=True)}
+    exact = scale_errors(_Lookup(far), dataset, range(10))
+    np.testing.assert_allclose(exact.log_errors, math.log(1.5), atol=1e-6)
+    assert exact.scene_aligned_l1 < 1e-5 and exact.l1 > 0.1
+    assert abs(exact.residual_kept) < 1e-5 and abs(exact.turn_missed) < 1e-5
+    assert exact.unexplained < 1e-6
+    # The residuals are a least-squares fit's: mean 0, uncorrelated with the line's scales.
+    r, f = exact.rotation_residuals, exact.log_turn_scales
+    assert abs(r.mean()) < 1e-9 and r.std() > 0.01 and f.std() > 0.1
+    assert abs(np.corrcoef(r, f)[0, 1]) < 1e-9
+
+    # The line's scale everywhere: exactly the line's errors; its L1 is the data statistics'.
+    turn = scale_errors(constants(line), dataset, range(10))
+    np.testing.assert_allclose(turn.log_errors, turn.rotation_residuals, atol=1e-6)
+    assert turn.residual_kept == pytest.approx(1, abs=1e-5)
+    assert turn.turn_missed == pytest.approx(0, abs=1e-5) and turn.unexplained < 1e-6
+    stats = depth_scale_statistics(dataset, range(10))
+    assert turn.l1 == pytest.approx(stats["rotation_fit_l1"], rel=1e-4)
+
+    # One constant for every sample: blind to the turn and to what the line misses.
+    blind = scale_errors(constants([2.0] * 10), dataset, range(10))
+    assert blind.residual_kept == pytest.approx(1, abs=1e-5)
+    assert blind.turn_missed == pytest.approx(1, abs=1e-5) and blind.unexplained < 1e-6
+    summary = blind.summary()
+    assert summary["samples"] == 10 and summary["turn_missed"] == blind.turn_missed
+    # No turn at all (a truck): nothing to follow, so no slope on it.
+    truck = SyntheticDataset(4, (28, 28), seed=3, trajectory="truck", length=4)
+    knows = _Lookup({t["extrinsics"].numpy().tobytes(): t["depths"] for t in truck})
+    assert math.isnan(scale_errors(knows, truck, range(4)).turn_missed)
+
+
+def test_scale_errors_tool_reads_a_run(trained_run):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    run_dir, summary = trained_run
+    tool = Path(__file__).parents[1] / "tools" / "scale_errors.py"
+    text = subprocess.run(
+        [sys.executable, str(tool), str(run_dir)], capture_output=True, text=True, check=True
+    ).stdout
+    lines = [line for line in text.splitlines() if line.startswith("|")]
+    assert "scene-aligned L1" in lines[0] and "residual kept" in lines[0]
+    (row,) = [line.split("|")[1:-1] for line in lines[2:]]
+    assert row[1].strip() == "final" and row[2].strip() == "synthetic" and row[3].strip() == "3"
+    assert float(row[4]) == pytest.approx(summary["final"]["val/synthetic/l1"], abs=1e-4)

@@ -71,7 +71,7 @@ def depth_scale_statistics(
         pairs = zip(depths, predictions, strict=True)
         return float(np.mean([float((d - p).abs().mean()) for d, p in pairs]))
 
-    rotation_r2, rotation_scales = _rotation_fit(np.array(angles), np.log(medians))
+    rotation_r2, rotation_scales = rotation_fit(np.array(angles), np.log(medians))
     low, high = np.percentile(logs, [5, 95])
     return {
         "samples": len(depths),
@@ -99,8 +99,12 @@ def mean_relative_rotation(extrinsics: torch.Tensor) -> float:
     return float(torch.arccos(cosine).mean())
 
 
-def _rotation_fit(angles: np.ndarray, log_medians: np.ndarray) -> tuple[float, list[float]]:
-    """R^2 and per-sample scales of the least-squares line log(median) ~ log(angle)."""
+def rotation_fit(angles: np.ndarray, log_medians: np.ndarray) -> tuple[float, list[float]]:
+    """R^2 and per-sample scales of the least-squares line ``log(median) ~ log(angle)``.
+
+    ``angles (N,)``: each sample's :func:`mean_relative_rotation` (radians); ``log_medians
+    (N,)``: the log of its median normalised depth. The scales are the line's ``exp`` at each
+    sample: the depth scale that the cameras' turn alone tells, fitted on these samples."""
     # 1e-3 rad keeps log finite for views that do not turn (dolly, truck: every angle ~ 0).
     features = np.stack([np.ones_like(angles), np.log(angles + 1e-3)], axis=1)
     coefficients, *_ = np.linalg.lstsq(features, log_medians, rcond=None)
