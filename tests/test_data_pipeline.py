@@ -9,7 +9,7 @@ from conftest import reprojection
 
 from mvdepth.data import build_dataset
 from mvdepth.data.sampling import sample_overlap, sample_random, sample_window
-from mvdepth.data.statistics import depth_scale_statistics, mean_relative_rotation
+from mvdepth.data.statistics import depth_scale_statistics, mean_layout, mean_relative_rotation
 from mvdepth.data.synthetic import (
     TRAJECTORIES,
     SyntheticDataset,
@@ -271,3 +271,24 @@ def test_the_normalisation_reading_reaches_the_data():
     assert every["scale"] == pytest.approx(others["scale"] * 3 / 4)
     ((dataset, _),) = build_val_sets(compose(["data.centres=all"]), items=1).values()
     assert dataset.centres == "all"
+
+
+def test_mean_layout_is_the_shape_a_camera_blind_model_can_learn():
+    """One sample's own layout times its own scale is that sample; the layout of other orbits
+    beats a flat map at the exact scale, and times the rotation line's scale it is a predictor
+    that never looks at the images."""
+    one = SyntheticDataset(4, (28, 28), seed=3, trajectory="orbit", length=1)
+    own = mean_layout(one, [0])
+    item = one[0]
+    valid = item["valid"] & (item["depths"] > 0)
+    assert own[valid].median() == pytest.approx(1.0, abs=0.05)
+    assert depth_scale_statistics(one, [0], layout=own)["layout_oracle_l1"] < 1e-5
+
+    training = SyntheticDataset(4, (28, 28), seed=0, trajectory="orbit", length=40)
+    layout = mean_layout(training, range(40))
+    assert layout.shape == (4, 28, 28) and torch.isfinite(layout).all()
+    scenes = SyntheticDataset(4, (28, 28), seed=3, trajectory="orbit", length=30)
+    stats = depth_scale_statistics(scenes, range(30), layout=layout)
+    assert stats["layout_oracle_l1"] < 0.95 * stats["scale_oracle_l1"], stats
+    assert stats["layout_rotation_l1"] < stats["rotation_fit_l1"], stats
+    assert "layout_oracle_l1" not in depth_scale_statistics(scenes, range(3))

@@ -47,6 +47,9 @@ def test_presets_expand_to_their_grids(tmp_path):
     frame_rope = Study.load("ablation_frame_rope").runs(tmp_path)
     assert len(frame_rope) == 2 * 3 * 3
     assert "model.aggregator.frame_encoding=rope" in frame_rope[-1].overrides
+    long = Study.load("small_cpu_long").runs(tmp_path)
+    assert len(long) == 4 * 3 and "train.steps=2400" in long[0].overrides
+    assert long[0].run_dir == tmp_path / "rope-seed0"
     assert Study.load("paper_depth").launch[:2] == ["accelerate", "launch"]
     ray_space = Study.load("ray_space").runs(tmp_path)
     assert len(ray_space) == 8 * 3 and "pe=ucpe_tadd" in ray_space[-1].overrides

@@ -85,13 +85,15 @@ def test_arkitscenes_official_validation_split_is_shipped():
 def test_scale_spread_tool_prints_one_row_per_trajectory_and_baseline():
     text = run(
         "scale_spread.py", "--trajectories", "orbit", "truck", "--baselines", "0.3", "0.05:1",
-        "--samples", "4", "--size", "28", "28",
+        "--samples", "4", "--size", "28", "28", "--layout-samples", "3",
     )  # fmt: skip
     lines = [line for line in text.splitlines() if line.startswith("|")]
     assert "rotation R^2" in lines[0] and "scale-oracle L1" in lines[0]
+    assert lines[0].rstrip().endswith("layout x oracle L1 | layout x rotation L1 |")
     rows = [line.split("|")[1:-1] for line in lines[2:]]
     assert [(r[0].strip(), r[1].strip(), r[2].strip()) for r in rows] == [
         ("orbit", "0.3-0.3", "4"), ("orbit", "0.05-1", "4"),
         ("truck", "0.3-0.3", "4"), ("truck", "0.05-1", "4"),
     ]  # fmt: skip
-    assert all(float(r[-2]) == 0.0 for r in rows[2:])  # a truck's views do not turn
+    assert all(float(r[-4]) == 0.0 for r in rows[2:])  # a truck's views do not turn
+    assert all(float(r[-1]) > 0 for r in rows)

@@ -7,14 +7,17 @@ For each trajectory and baseline range, over ``--samples`` validation samples of
 views and size: the std of log(normalisation factor / mean scene depth) and the L1 of the
 camera-blind constant predictors, of an oracle that knows each sample's scale but not its shape,
 and how much of the scale the cameras' relative rotations alone explain (R^2 and the L1 of a
-per-sample constant fitted on them; see :mod:`mvdepth.data.statistics`). A Markdown table.
+per-sample constant fitted on them), and the L1 of the setting's mean layout (a per-pixel median
+of depth / median depth over ``--layout-samples`` training samples, seed 0) times each sample's
+own scale and times the rotation line's: what a model gets from the cameras and a layout that
+ignores the images. See :mod:`mvdepth.data.statistics`. A Markdown table.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from mvdepth.data.statistics import depth_scale_statistics
+from mvdepth.data.statistics import depth_scale_statistics, mean_layout
 from mvdepth.data.synthetic import SyntheticDataset
 from mvdepth.utils.markdown import markdown_table
 
@@ -37,6 +40,8 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=4)
     parser.add_argument("--size", type=int, nargs=2, default=(112, 112), metavar=("H", "W"))
     parser.add_argument("--seed", type=int, default=1, help="dataset seed (1: the val split's)")
+    parser.add_argument("--layout-samples", type=int, default=300,
+                        help="training samples (seed 0) for the mean layout; 0: none")  # fmt: skip
     args = parser.parse_args()
     rows = []
     for trajectory in args.trajectories:
@@ -45,18 +50,27 @@ def main() -> None:
                 args.views, tuple(args.size), seed=args.seed, trajectory=trajectory,
                 baseline=baseline, length=args.samples, fov_degrees=(50, 70),
             )  # fmt: skip
-            stats = depth_scale_statistics(dataset, range(args.samples), progress=True)
+            layout = None
+            if args.layout_samples:
+                training = SyntheticDataset(
+                    args.views, tuple(args.size), seed=0, trajectory=trajectory,
+                    baseline=baseline, length=args.layout_samples, fov_degrees=(50, 70),
+                )  # fmt: skip
+                layout = mean_layout(training, range(args.layout_samples), progress=True)
+            stats = depth_scale_statistics(dataset, range(args.samples), True, layout)
+            both = ("layout_oracle_l1", "layout_rotation_l1")
+            layouts = [f"{stats[k]:.3f}" if k in stats else "-" for k in both]
             rows.append([
                 trajectory, f"{baseline[0]:g}-{baseline[1]:g}", stats["samples"],
                 f"{stats['log_spread']:.3f}", f"{stats['log_range']:.2f}",
                 f"{stats['mean_depth']:.3f}", f"{stats['mean_depth_l1']:.3f}",
                 f"{stats['median_depth_l1']:.3f}", f"{stats['scale_oracle_l1']:.3f}",
-                f"{stats['rotation_r2']:.2f}", f"{stats['rotation_fit_l1']:.3f}",
+                f"{stats['rotation_r2']:.2f}", f"{stats['rotation_fit_l1']:.3f}", *layouts,
             ])  # fmt: skip
     headers = [
         "trajectory", "baseline", "samples", "std log(factor/depth)", "5-95% width",
         "mean depth", "mean-depth L1", "median-depth L1", "scale-oracle L1", "rotation R^2",
-        "rotation-fit L1",
+        "rotation-fit L1", "layout x oracle L1", "layout x rotation L1",
     ]  # fmt: skip
     print(markdown_table(headers, rows))
 

@@ -19,8 +19,31 @@ import torch
 from torch.utils.data import Dataset
 
 
+def mean_layout(dataset: Dataset, indices: Sequence[int], progress: bool = False) -> torch.Tensor:
+    """``(S, H, W)``: the per-pixel median over the items ``indices`` of depth / the item's
+    median depth (over its valid pixels), 1 where no item has a valid pixel.
+
+    The average layout of a setting's scenes at scale 1 (the floor nearer at the bottom, the
+    far wall at the top): what a model can learn about the shape without looking at the images.
+    Items need ``depths (S, H, W)`` and ``valid (S, H, W)`` of one shape."""
+    from tqdm.auto import tqdm
+
+    ratios = []
+    for index in tqdm(indices, desc="layout", disable=not progress):
+        item = dataset[index]
+        depths, valid = item["depths"].float(), item["valid"] & (item["depths"] > 0)
+        if valid.any():
+            ratios.append(torch.where(valid, depths / depths[valid].median(), torch.nan))
+    if not ratios:
+        raise ValueError("mean_layout: no item has a valid depth pixel")
+    return torch.stack(ratios).nanmedian(dim=0).values.nan_to_num(1.0)
+
+
 def depth_scale_statistics(
-    dataset: Dataset, indices: Sequence[int], progress: bool = False
+    dataset: Dataset,
+    indices: Sequence[int],
+    progress: bool = False,
+    layout: torch.Tensor | None = None,
 ) -> dict:
     """Depth-scale statistics of the items ``indices`` of ``dataset``.
 
@@ -46,11 +69,15 @@ def depth_scale_statistics(
       the angle grows with the baseline, under a dolly or truck it is 0 (R^2 = 0) and the scale
       can only come from the images' parallax;
     - ``rotation_fit_l1``: the L1 of predicting each sample's depth as that line's scale
-      (one constant per sample, from the cameras alone).
+      (one constant per sample, from the cameras alone);
+    - with a ``layout (S, H, W)`` (:func:`mean_layout`, best taken from other samples):
+      ``layout_oracle_l1`` and ``layout_rotation_l1``, the L1 of predicting that layout times
+      the sample's own median depth, and times the rotation line's scale. The second needs
+      nothing of the images: a camera-blind layout and the cameras' turn.
     """
     from tqdm.auto import tqdm
 
-    logs, depths, angles = [], [], []
+    logs, depths, angles, layouts = [], [], [], []
     for index in tqdm(indices, desc="samples", disable=not progress):
         item = dataset[index]
         values = item["depths"][item["valid"] & (item["depths"] > 0)].double()
@@ -59,6 +86,8 @@ def depth_scale_statistics(
         logs.append(-math.log(float(values.mean())))
         depths.append(values)
         angles.append(mean_relative_rotation(item["extrinsics"]))
+        if layout is not None:
+            layouts.append(layout[item["valid"] & (item["depths"] > 0)].double())
     if not depths:
         raise ValueError("depth_scale_statistics: no item has a valid depth pixel")
     logs = np.array(logs)
@@ -73,6 +102,15 @@ def depth_scale_statistics(
 
     rotation_r2, rotation_scales = rotation_fit(np.array(angles), np.log(medians))
     low, high = np.percentile(logs, [5, 95])
+    if layout is not None:
+        rows = zip(depths, layouts, medians, rotation_scales, strict=True)
+        errors = [((m * p - d).abs().mean(), (r * p - d).abs().mean()) for d, p, m, r in rows]
+        extra = {
+            "layout_oracle_l1": float(np.mean([float(e[0]) for e in errors])),
+            "layout_rotation_l1": float(np.mean([float(e[1]) for e in errors])),
+        }
+    else:
+        extra = {}
     return {
         "samples": len(depths),
         "log_spread": float(logs.std(ddof=1)) if len(logs) > 1 else 0.0,
@@ -83,6 +121,7 @@ def depth_scale_statistics(
         "scale_oracle_l1": l1(medians),
         "rotation_r2": rotation_r2,
         "rotation_fit_l1": l1(rotation_scales),
+        **extra,
     }
 
 
