@@ -130,7 +130,7 @@ def test_synthetic_baseline_is_deterministic_and_varies_per_sample():
         SyntheticDataset(4, (28, 28), seed=3, trajectory="orbit", baseline=(0.3, 0.3), length=40),
         range(40),
     )
-    # log-uniform over 10x has std ln(10) / sqrt(12) = 0.66; a fixed step leaves the scene's
+    # log-uniform over 20x has std ln(20) / sqrt(12) = 0.86; a fixed step leaves the scene's
     # own spread only.
     assert varied["log_spread"] > 0.45 and fixed["log_spread"] < 0.3, (varied, fixed)
     assert varied["log_spread"] > 2 * fixed["log_spread"]

@@ -1,5 +1,5 @@
 # The paper's Tables 1-2 grid: qk x vo encodings in {none, 2D, P, P+2D}, on the small CPU
-# setting (orbit trajectories with the 10x baseline range; 16 encodings x 3 seeds):
+# setting (orbit trajectories with the 20x baseline range; 16 encodings x 3 seeds):
 #   python tools/study.py ablation_qk_vo --jobs 2 threads_per_run=1
 experiment: study_small
 pes:

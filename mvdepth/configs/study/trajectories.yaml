@@ -1,5 +1,5 @@
 # Where does the camera help, and where does the decoupling? The small CPU setting with five
-# camera trajectories (each with the 10x baseline range of experiment=study_small):
+# camera trajectories (each with the 20x baseline range of experiment=study_small):
 #   orbit: R and t change together (the paper's case for DPPE); pan: R only (one centre, the
 #   scale comes from the depth rule); dolly, truck: t only; random: spread around the first view.
 #   python tools/study.py trajectories --jobs 2 threads_per_run=1
