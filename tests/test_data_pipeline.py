@@ -292,3 +292,10 @@ def test_mean_layout_is_the_shape_a_camera_blind_model_can_learn():
     assert stats["layout_oracle_l1"] < 0.95 * stats["scale_oracle_l1"], stats
     assert stats["layout_rotation_l1"] < stats["rotation_fit_l1"], stats
     assert "layout_oracle_l1" not in depth_scale_statistics(scenes, range(3))
+    # By hand: ratios to each item's median (torch's lower median of an even count), the
+    # median over the items that see a pixel, 1 where none does.
+    items = [
+        {"depths": torch.tensor([[[2.0, 4.0, 5.0]]]), "valid": torch.tensor([[[1, 0, 0]]]).bool()},
+        {"depths": torch.tensor([[[1.0, 3.0, 5.0]]]), "valid": torch.tensor([[[1, 1, 0]]]).bool()},
+    ]
+    torch.testing.assert_close(mean_layout(items, [0, 1]), torch.tensor([[[1.0, 3.0, 1.0]]]))

@@ -294,6 +294,10 @@ def test_scale_errors_tell_the_rotation_line_from_triangulation():
     summary = blind.summary()
     assert summary["samples"] == 10 and summary["turn_missed"] == blind.turn_missed
     # No turn at all (a truck): nothing to follow, so no slope on it.
+    # A sample without a valid pixel has no scale: named, not averaged in as NaN.
+    blank = [dict(items[0], valid=torch.zeros_like(items[0]["valid"]))]
+    with pytest.raises(ValueError, match="item 0 has no valid pixel"):
+        scale_errors(_Lookup(far), blank, [0])
     truck = SyntheticDataset(4, (28, 28), seed=3, trajectory="truck", length=4)
     knows = _Lookup({t["extrinsics"].numpy().tobytes(): t["depths"] for t in truck})
     assert math.isnan(scale_errors(knows, truck, range(4)).turn_missed)
