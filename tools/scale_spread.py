@@ -46,16 +46,16 @@ def main() -> None:
     rows = []
     for trajectory in args.trajectories:
         for baseline in args.baselines:
+            common = dict(trajectory=trajectory, baseline=baseline, fov_degrees=(50, 70))
+            size = tuple(args.size)
             dataset = SyntheticDataset(
-                args.views, tuple(args.size), seed=args.seed, trajectory=trajectory,
-                baseline=baseline, length=args.samples, fov_degrees=(50, 70),
-            )  # fmt: skip
+                args.views, size, seed=args.seed, length=args.samples, **common
+            )
             layout = None
             if args.layout_samples:
                 training = SyntheticDataset(
-                    args.views, tuple(args.size), seed=0, trajectory=trajectory,
-                    baseline=baseline, length=args.layout_samples, fov_degrees=(50, 70),
-                )  # fmt: skip
+                    args.views, size, seed=0, length=args.layout_samples, **common
+                )
                 layout = mean_layout(training, range(args.layout_samples), progress=True)
             stats = depth_scale_statistics(dataset, range(args.samples), True, layout)
             both = ("layout_oracle_l1", "layout_rotation_l1")

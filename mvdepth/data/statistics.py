@@ -80,14 +80,15 @@ def depth_scale_statistics(
     logs, depths, angles, layouts = [], [], [], []
     for index in tqdm(indices, desc="samples", disable=not progress):
         item = dataset[index]
-        values = item["depths"][item["valid"] & (item["depths"] > 0)].double()
+        mask = item["valid"] & (item["depths"] > 0)
+        values = item["depths"][mask].double()
         if values.numel() == 0:
             continue
         logs.append(-math.log(float(values.mean())))
         depths.append(values)
         angles.append(mean_relative_rotation(item["extrinsics"]))
         if layout is not None:
-            layouts.append(layout[item["valid"] & (item["depths"] > 0)].double())
+            layouts.append(layout[mask].double())
     if not depths:
         raise ValueError("depth_scale_statistics: no item has a valid depth pixel")
     logs = np.array(logs)
@@ -96,21 +97,16 @@ def depth_scale_statistics(
     median = float(np.median(medians))
 
     def l1(predictions) -> float:
-        """The samples' mean L1 of predicting one constant per sample."""
+        """The samples' mean L1 of one prediction per sample (a constant or its valid pixels)."""
         pairs = zip(depths, predictions, strict=True)
         return float(np.mean([float((d - p).abs().mean()) for d, p in pairs]))
 
     rotation_r2, rotation_scales = rotation_fit(np.array(angles), np.log(medians))
     low, high = np.percentile(logs, [5, 95])
+    extra = {}
     if layout is not None:
-        rows = zip(depths, layouts, medians, rotation_scales, strict=True)
-        errors = [((m * p - d).abs().mean(), (r * p - d).abs().mean()) for d, p, m, r in rows]
-        extra = {
-            "layout_oracle_l1": float(np.mean([float(e[0]) for e in errors])),
-            "layout_rotation_l1": float(np.mean([float(e[1]) for e in errors])),
-        }
-    else:
-        extra = {}
+        for key, scales in (("layout_oracle_l1", medians), ("layout_rotation_l1", rotation_scales)):
+            extra[key] = l1([p * s for p, s in zip(layouts, scales, strict=True)])
     return {
         "samples": len(depths),
         "log_spread": float(logs.std(ddof=1)) if len(logs) > 1 else 0.0,
