@@ -7,7 +7,7 @@ tables); it sits below both, so neither imports the other.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import AbstractContextManager, nullcontext
 
 import torch
@@ -47,7 +47,47 @@ def build_val_sets(cfg: DictConfig, items: int | None = None) -> dict[str, tuple
     return out
 
 
-@torch.no_grad()
+def predict_each(
+    model: torch.nn.Module,
+    dataset,
+    indices: Iterable[int],
+    *,
+    device: torch.device | str = "cpu",
+    autocast: Callable[[], AbstractContextManager] = nullcontext,
+    progress: str | None = None,
+    on_bad_sample: Callable[[BadSample], None] | None = None,
+) -> Iterator[tuple[int, dict, dict, torch.Tensor]]:
+    """``model``'s prediction of ``dataset[i]`` for ``i in indices``, one sample at a time.
+
+    Yields ``(i, item, batch, depth)``: the item, its one-sample batch
+    (:func:`~mvdepth.data.collate_views`, tensors on ``device``) and the predicted ``depth (1, S,
+    H, W)`` in float32 at the normalised scale. The model runs in eval mode without gradients
+    and gets its mode back when the loop ends. A sample the dataset cannot read
+    (:class:`~mvdepth.data.index.BadSample`: an evaluation never substitutes another) is left
+    out, named in a warning and handed to ``on_bad_sample``. ``progress``: a progress-bar label.
+    """
+    was_training = model.training
+    model.eval()
+    try:
+        for i in tqdm(list(indices), desc=progress, disable=progress is None, unit="sample"):
+            try:
+                item = dataset[i]
+            except BadSample as error:
+                warnings.warn(f"left out of the evaluation: {error}", stacklevel=3)
+                if on_bad_sample is not None:
+                    on_bad_sample(error)
+                continue
+            batch = {
+                key: value.to(device) if isinstance(value, torch.Tensor) else value
+                for key, value in collate_views([item]).items()
+            }
+            with torch.no_grad(), autocast():
+                out = model(batch["images"], batch["extrinsics"], batch["intrinsics"])
+            yield i, item, batch, out["depth"].float()
+    finally:
+        model.train(was_training)
+
+
 def evaluate_dataset(
     model: torch.nn.Module,
     dataset,
@@ -74,23 +114,17 @@ def evaluate_dataset(
             raise ValueError(f"units must be among {UNITS}, got {unit!r}")
     extra = ("mean_depth_l1",) if mean_depth is not None else ()
     means = {unit: MetricMeans(METRICS + (extra if unit == "normalised" else ())) for unit in units}
-    indices = list(indices)
-    was_training = model.training
-    model.eval()
-    for i in tqdm(indices, desc=progress, disable=progress is None, unit="sample"):
-        try:
-            item = dataset[i]
-        except BadSample as error:
-            warnings.warn(f"left out of the evaluation: {error}", stacklevel=2)
-            for unit in units:
-                means[unit].excluded += 1
-            continue
-        batch = collate_views([item])
-        images, valid = batch["images"].to(device), batch["valid"].to(device)
-        target = batch["depths"].to(device)
-        with autocast():
-            out = model(images, batch["extrinsics"].to(device), batch["intrinsics"].to(device))
-        depth = out["depth"].float()
+
+    def exclude(_: BadSample) -> None:
+        for unit in units:
+            means[unit].excluded += 1
+
+    samples = predict_each(
+        model, dataset, indices, device=device, autocast=autocast, progress=progress,
+        on_bad_sample=exclude,
+    )  # fmt: skip
+    for _, _, batch, depth in samples:
+        target, valid = batch["depths"], batch["valid"]
         for unit in units:
             scale = batch["scale"] if unit == "dataset" else None
             metrics = depth_metrics(
@@ -102,5 +136,4 @@ def evaluate_dataset(
                     constant, target, valid, max_depth=max_depth
                 )["l1"]
             means[unit].add(metrics)
-    model.train(was_training)
     return means

@@ -293,14 +293,37 @@ def test_scale_errors_tell_the_rotation_line_from_triangulation():
     assert blind.turn_missed == pytest.approx(1, abs=1e-5) and blind.unexplained < 1e-6
     summary = blind.summary()
     assert summary["samples"] == 10 and summary["turn_missed"] == blind.turn_missed
-    # No turn at all (a truck): nothing to follow, so no slope on it.
     # A sample without a valid pixel has no scale: named, not averaged in as NaN.
     blank = [dict(items[0], valid=torch.zeros_like(items[0]["valid"]))]
     with pytest.raises(ValueError, match="item 0 has no valid pixel"):
         scale_errors(_Lookup(far), blank, [0])
+    # No turn at all (a truck): nothing to follow, so no slope on it.
     truck = SyntheticDataset(4, (28, 28), seed=3, trajectory="truck", length=4)
     knows = _Lookup({t["extrinsics"].numpy().tobytes(): t["depths"] for t in truck})
     assert math.isnan(scale_errors(knows, truck, range(4)).turn_missed)
+
+
+def test_scale_errors_leave_out_an_unreadable_sample_and_restore_the_mode():
+    from mvdepth.data.index import BadSample
+    from mvdepth.data.synthetic import SyntheticDataset
+    from mvdepth.eval.scale import scale_errors
+
+    dataset = SyntheticDataset(4, (28, 28), seed=3, trajectory="orbit", length=4)
+    items = [dataset[i] for i in range(4)]
+
+    class OneBad:
+        def __getitem__(self, i):
+            if i == 2:
+                raise BadSample("synthetic sample 2 is unusable: /data/scene2/depth.png")
+            return items[i]
+
+    model = _Lookup({it["extrinsics"].numpy().tobytes(): it["depths"] for it in items}).train()
+    with pytest.warns(UserWarning, match="left out of the evaluation.*scene2/depth.png"):
+        errors = scale_errors(model, OneBad(), range(4))
+    assert len(errors.log_errors) == 3 and errors.l1 < 1e-6
+    assert model.training
+    with pytest.raises(ValueError, match="no readable samples"), pytest.warns(UserWarning):
+        scale_errors(model, OneBad(), [2])
 
 
 def test_scale_errors_tool_reads_a_run(trained_run):

@@ -31,11 +31,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch.utils.data import Dataset
-from tqdm.auto import tqdm
 
-from mvdepth.data import collate_views
 from mvdepth.data.statistics import mean_relative_rotation, rotation_fit
 from mvdepth.metrics import depth_metrics
+from mvdepth.validation import predict_each
 
 
 def _slope(y: np.ndarray, x: np.ndarray) -> float:
@@ -98,7 +97,6 @@ class ScaleErrors:
         }
 
 
-@torch.no_grad()
 def scale_errors(
     model: torch.nn.Module,
     dataset: Dataset,
@@ -111,22 +109,15 @@ def scale_errors(
 
     ``model(images, extrinsics, intrinsics)["depth"]`` is ``(1, S, H, W)`` at the normalised
     scale for items with ``depths``, ``valid`` and ``extrinsics (S, 4, 4)`` (world-to-camera);
-    an item needs at least one valid pixel with a positive target. ``progress``: a progress-bar
-    label.
+    an item needs at least one valid pixel with a positive target. A sample the dataset cannot
+    read is left out, as in :func:`~mvdepth.validation.evaluate_dataset`. ``progress``: a
+    progress-bar label.
     """
     log_errors, log_medians, angles, l1, aligned = [], [], [], [], []
-    was_training = model.training
-    model.eval()
-    for i in tqdm(list(indices), desc=progress, disable=progress is None, unit="sample"):
-        item = dataset[i]
-        batch = collate_views([item])
-        target, valid = batch["depths"].to(device), batch["valid"].to(device)
-        out = model(
-            batch["images"].to(device),
-            batch["extrinsics"].to(device),
-            batch["intrinsics"].to(device),
-        )
-        depth = out["depth"].float()
+    for i, item, batch, depth in predict_each(
+        model, dataset, indices, device=device, progress=progress
+    ):
+        target, valid = batch["depths"], batch["valid"]
         mask = valid & torch.isfinite(target) & (target > 0)
         if not mask.any():
             raise ValueError(f"scale_errors: item {i} has no valid pixel with a positive depth")
@@ -137,9 +128,8 @@ def scale_errors(
         angles.append(mean_relative_rotation(item["extrinsics"]))
         l1.append(float(depth_metrics(depth, target, valid)["l1"][0]))
         aligned.append(float(depth_metrics(depth, target, valid, alignment="scene")["l1"][0]))
-    model.train(was_training)
     if not log_errors:
-        raise ValueError("scale_errors: no samples given")
+        raise ValueError("scale_errors: no readable samples given")
     log_medians = np.array(log_medians)
     _, line = rotation_fit(np.array(angles), log_medians)
     turn = np.log(np.array(line))
