@@ -293,6 +293,18 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
         ValueError, match=r"results.jsonl: the row of trajectory-orbit/prope-seed0.*train.steps"
     ):
         run_study(changed, elsewhere, results=moved, progress=False)
+    # The same overrides over a preset changed since (the row's config, or the finished
+    # folder's, says what the run trained with): refused too, naming the key.
+    assert rows[1]["config"]["train"]["steps"] == 2 and "run_dir" not in rows[1]["config"]
+    rows[1]["config"]["train"]["lr"] = 0.5
+    moved.write_text("".join(json.dumps(row) + "\n" for row in rows))
+    with pytest.raises(ValueError, match=r"row of trajectory-orbit/rope-seed0 .*train.lr: 0.5 ->"):
+        run_study(study, elsewhere, results=moved, progress=False)
+    stored = out / "trajectory-orbit" / "prope-seed0" / "config.yaml"
+    stored.write_text(stored.read_text().replace("lr: 0.001", "lr: 0.002", 1))
+    (out / "results.jsonl").unlink(missing_ok=True)
+    with pytest.raises(ValueError, match=r"prope-seed0 was trained with another config.*train.lr"):
+        run_study(study, out, progress=False)
 
 
 def test_studies_of_the_cpu_proxy_draw_unsmoothed_curves():

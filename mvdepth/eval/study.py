@@ -13,7 +13,10 @@ What the table and the figure need of a finished run (its checkpoints' scores an
 curves, a few kilobytes) is kept as one row of a results file (``<out>/results.jsonl`` unless
 another is named, e.g. one committed beside the study's write-up). A run with a row there counts
 as done even when its folder is gone, so a study spans sessions and machines by carrying that
-file alone; a row whose overrides differ from the preset's is refused, never reused.
+file alone. A row, or a finished run folder, that was trained with another config than the
+study would train now (other overrides, or a preset such as ``experiment=study_small`` changed
+since) is refused, naming what differs, never reused. Rows recorded before rows kept their
+config are checked by their overrides alone.
 
 The table compares every encoding with the preset's ``references``, paired by seed: ``rope``
 and ``prope`` unless the preset names the runs of its grid that are them (an ablation grid calls
@@ -45,7 +48,7 @@ from omegaconf import OmegaConf
 from mvdepth.config import CONFIG_DIR, apply_overrides, compose
 from mvdepth.eval.evaluate import evaluate_checkpoints
 from mvdepth.pe import ENCODING_OPTIONS, resolve_encoding
-from mvdepth.runs import RunDir
+from mvdepth.runs import RunDir, config_differences, stored_config
 from mvdepth.utils.io import read_jsonl, write_text_atomic
 from mvdepth.utils.markdown import markdown_table
 
@@ -71,6 +74,38 @@ class RunSpec:
         """The overrides that define what is trained (all but where it is written)."""
         return [o for o in self.overrides if not o.startswith("run_dir=")]
 
+    def config(self) -> dict:
+        """The training config these overrides compose to now, as plain data, without
+        :data:`WHERE_KEYS`."""
+        return _what_is_trained(compose(self.overrides))
+
+
+WHERE_KEYS = ("run_dir", "resume")
+"""Config keys that say where a run is written and how it was started, not what it trains."""
+
+
+def _what_is_trained(cfg) -> dict:
+    data = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else dict(cfg)
+    return {key: value for key, value in data.items() if key not in WHERE_KEYS}
+
+
+def check_trained_config(stored, run: RunSpec, source: str | Path) -> None:
+    """Refuse ``stored`` (the config a run was trained with) if ``run`` would now train another.
+
+    Raises:
+        ValueError: naming ``source`` (the results file and row, or the run folder) and each
+            differing key with both values.
+    """
+    now = OmegaConf.create(run.config())
+    differences = config_differences(stored_config(stored, like=now), now, WHERE_KEYS)
+    if differences:
+        listed = "; ".join(f"{key}: {old!r} -> {new!r}" for key, old, new in differences)
+        raise ValueError(
+            f"{source} was trained with another config than the study asks for now "
+            f"({len(differences)} differing keys: {listed}); remove it to train it again, or "
+            "write the study elsewhere (--out, --results)"
+        )
+
 
 def _group(levels: dict[str, str]) -> str:
     return "/".join(f"{k}={v}" for k, v in levels.items()) or "all"
@@ -85,7 +120,8 @@ class RunResult:
     weights at the last step); ``curves``: the trainer's validation curves as
     :class:`mvdepth.eval.curves.Run` holds them, ``{dataset: {metric: (steps, values)}}``;
     ``machines``: where it trained (:meth:`mvdepth.runs.RunDir.read_machines`; [] in rows of
-    runs from before runs recorded it)."""
+    runs from before runs recorded it); ``config``: the config it trained with, without
+    :data:`WHERE_KEYS` (None in rows from before rows kept it)."""
 
     run: str
     pe: str
@@ -97,6 +133,7 @@ class RunResult:
     scores: dict[int, float]
     curves: dict[str, dict[str, tuple[list[float], list[float]]]]
     machines: list[dict] = field(default_factory=list)
+    config: dict | None = None
 
     @property
     def group(self) -> str:
@@ -277,6 +314,8 @@ def read_results(path: Path, runs: list[RunSpec], out: Path) -> dict[str, RunRes
                 f"study asks for now ({', '.join(changed)}); remove the row (and its run "
                 "folder) to train it again, or write the study elsewhere (--out, --results)"
             )
+        if result.config is not None:
+            check_trained_config(result.config, run, f"{path}: the row of {result.run}")
         results[result.run] = result
     return results
 
@@ -297,6 +336,7 @@ def collect_result(run: RunSpec, out: Path, metric: str) -> RunResult:
     return RunResult(
         _key(run, out), run.pe, run.seed, run.levels, run.settings, loaded.name, metric,
         _scores(run.run_dir, metric), curves, RunDir(run.run_dir).read_machines(),
+        _what_is_trained(OmegaConf.load(RunDir(run.run_dir).config)),
     )  # fmt: skip
 
 
@@ -338,6 +378,9 @@ def run_study(
     results = Path(results) if results else out / "results.jsonl"
     runs = study.runs(out)
     recorded = read_results(results, runs, out)
+    for run in runs:  # before anything trains: a stale finished folder is never tabulated
+        if is_complete(run):
+            check_trained_config(OmegaConf.load(RunDir(run.run_dir).config), run, run.run_dir)
     todo = [r for r in runs if not is_complete(r) and _key(r, out) not in recorded] if train else []
 
     def record(run: RunSpec) -> None:
