@@ -300,6 +300,14 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
     moved.write_text("".join(json.dumps(row) + "\n" for row in rows))
     with pytest.raises(ValueError, match=r"row of trajectory-orbit/rope-seed0 .*train.lr: 0.5 ->"):
         run_study(study, elsewhere, results=moved, progress=False)
+    # A row from before rows kept their config: its number of steps is still checked.
+    del rows[1]["config"]
+    moved.write_text("".join(json.dumps(row) + "\n" for row in rows))
+    run_study(study, elsewhere, results=moved, progress=False)  # the same length: taken
+    rows[1]["scores"].append([3, 1.0])  # as if the preset had trained it for 3 steps then
+    moved.write_text("".join(json.dumps(row) + "\n" for row in rows))
+    with pytest.raises(ValueError, match=r"rope-seed0 was trained for 3 steps, .* asks for 2 now"):
+        run_study(study, elsewhere, results=moved, progress=False)
     stored = out / "trajectory-orbit" / "prope-seed0" / "config.yaml"
     stored.write_text(stored.read_text().replace("lr: 0.001", "lr: 0.002", 1))
     (out / "results.jsonl").unlink(missing_ok=True)

@@ -16,7 +16,7 @@ as done even when its folder is gone, so a study spans sessions and machines by 
 file alone. A row, or a finished run folder, that was trained with another config than the
 study would train now (other overrides, or a preset such as ``experiment=study_small`` changed
 since) is refused, naming what differs, never reused. Rows recorded before rows kept their
-config are checked by their overrides alone.
+config are checked by their overrides and their number of steps.
 
 The table compares every encoding with the preset's ``references``, paired by seed: ``rope``
 and ``prope`` unless the preset names the runs of its grid that are them (an ablation grid calls
@@ -314,8 +314,16 @@ def read_results(path: Path, runs: list[RunSpec], out: Path) -> dict[str, RunRes
                 f"study asks for now ({', '.join(changed)}); remove the row (and its run "
                 "folder) to train it again, or write the study elsewhere (--out, --results)"
             )
+        source = f"{path}: the row of {result.run}"
         if result.config is not None:
-            check_trained_config(result.config, run, f"{path}: the row of {result.run}")
+            check_trained_config(result.config, run, source)
+        elif result.scores and max(result.scores) != run.config()["train"]["steps"]:
+            # A row from before rows kept their config: its length at least is on record.
+            raise ValueError(
+                f"{source} was trained for {max(result.scores)} steps, the study asks for "
+                f"{run.config()['train']['steps']} now; remove the row to train it again, or "
+                "write the study elsewhere (--out, --results)"
+            )
         results[result.run] = result
     return results
 
