@@ -39,11 +39,12 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from mvdepth.config import CONFIG_DIR, apply_overrides, compose
 from mvdepth.eval.evaluate import evaluate_checkpoints
@@ -74,9 +75,10 @@ class RunSpec:
         """The overrides that define what is trained (all but where it is written)."""
         return [o for o in self.overrides if not o.startswith("run_dir=")]
 
+    @cached_property
     def config(self) -> dict:
         """The training config these overrides compose to now, as plain data, without
-        :data:`WHERE_KEYS`."""
+        :data:`WHERE_KEYS` (composed once per run)."""
         return _what_is_trained(compose(self.overrides))
 
 
@@ -84,8 +86,11 @@ WHERE_KEYS = ("run_dir", "resume")
 """Config keys that say where a run is written and how it was started, not what it trains."""
 
 
-def _what_is_trained(cfg) -> dict:
-    data = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else dict(cfg)
+_REFUSED = "remove it to train it again, or write the study elsewhere (--out, --results)"
+
+
+def _what_is_trained(cfg: DictConfig) -> dict:
+    data = OmegaConf.to_container(cfg, resolve=True)
     return {key: value for key, value in data.items() if key not in WHERE_KEYS}
 
 
@@ -96,14 +101,13 @@ def check_trained_config(stored, run: RunSpec, source: str | Path) -> None:
         ValueError: naming ``source`` (the results file and row, or the run folder) and each
             differing key with both values.
     """
-    now = OmegaConf.create(run.config())
+    now = OmegaConf.create(run.config)
     differences = config_differences(stored_config(stored, like=now), now, WHERE_KEYS)
     if differences:
         listed = "; ".join(f"{key}: {old!r} -> {new!r}" for key, old, new in differences)
         raise ValueError(
             f"{source} was trained with another config than the study asks for now "
-            f"({len(differences)} differing keys: {listed}); remove it to train it again, or "
-            "write the study elsewhere (--out, --results)"
+            f"({len(differences)} differing keys: {listed}); {_REFUSED}"
         )
 
 
@@ -317,12 +321,11 @@ def read_results(path: Path, runs: list[RunSpec], out: Path) -> dict[str, RunRes
         source = f"{path}: the row of {result.run}"
         if result.config is not None:
             check_trained_config(result.config, run, source)
-        elif result.scores and max(result.scores) != run.config()["train"]["steps"]:
+        elif result.scores and max(result.scores) != (steps := run.config["train"]["steps"]):
             # A row from before rows kept their config: its length at least is on record.
             raise ValueError(
                 f"{source} was trained for {max(result.scores)} steps, the study asks for "
-                f"{run.config()['train']['steps']} now; remove the row to train it again, or "
-                "write the study elsewhere (--out, --results)"
+                f"{steps} now; {_REFUSED}"
             )
         results[result.run] = result
     return results
