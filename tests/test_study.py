@@ -316,7 +316,7 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
 
 
 def test_studies_of_the_cpu_proxy_draw_unsmoothed_curves():
-    """Each run of the CPU proxy has 9 validation points in 800 steps; the paper's smoothing
+    """Each run of the CPU proxy has 14 validation points in 1,300 steps; the paper's smoothing
     (0.95 per 1k iterations) would draw them as a lagging running mean that ends far above the
     final values the tables report."""
     studies = [Study.load(p) for p in sorted(study_module.STUDY_DIR.glob("*.yaml"))]

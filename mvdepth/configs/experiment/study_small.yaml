@@ -1,6 +1,6 @@
 # @package _global_
-# One run of the small CPU PE study (mvdepth/configs/study/small_cpu.yaml), about 3.5 minutes
-# on one core:
+# One run of the small CPU PE study (mvdepth/configs/study/small_cpu.yaml), 5.6-5.7 minutes on
+# one core of a 2-core AMD EPYC, two runs at a time:
 #   OMP_NUM_THREADS=1 mvdepth-train experiment=study_small pe=prope seed=0
 # The camera-informative setting: orbits whose relative baseline (camera step / distance to
 # the scene) is drawn per sample over 20x, so the normalised depth scale is in the cameras and
@@ -8,7 +8,10 @@
 # paper's head dim, so every encoding has its full per-head layout) and the paper's frozen
 # backbone: proxy_controls' frozen_backbone level learned as well as the trainable one and a run
 # is 40 % faster (docs/study-small-cpu.md shows both; the trainable variant is
-# model.backbone.trainable=all). The study sets pe, seed, run_dir and any factor's overrides.
+# model.backbone.trainable=all). 1,300 steps with the learning rate decaying over the last 90 %:
+# the length that fits the 6-minute budget, at which PRoPE ends under half the mean-depth L1 on
+# 5 of 5 seeds (800 steps, the first version, left it at that line; docs/study-small-cpu.md,
+# "Which length"). The study sets pe, seed, run_dir and any factor's overrides.
 defaults:
   - override /model: tiny
   - override /pe: rope
@@ -34,12 +37,12 @@ data:
       image_size: [112, 112]
       options: {trajectory: orbit, baseline: [0.05, 1.0], fov_degrees: [50, 70]}
 train:
-  steps: 800
+  steps: 1300
   lr: 1.0e-3
   min_lr: 1.0e-5
   warmup_steps: 30
   schedule: warmup_stable_decay
-  decay_fraction: 0.3
+  decay_fraction: 0.9
   log_every: 20
   val_every: 100
   save_every: 100

@@ -23,7 +23,7 @@ seeds: [0, 1, 2]
 # rope and prope under their stream names (qk 2D, vo none is VGGT's RoPE; P+2D on both, PRoPE).
 references: [qk_2D__vo_none, qk_P+2D__vo_P+2D]
 metric: l1
-ema: 0  # 800-step runs: the paper's 0.95 per 1k iterations would only add lag
+ema: 0  # 1,300-step runs: the paper's 0.95 per 1k iterations would only add lag
 # The grid is a 2^4 factorial: P and 2D in qk, P and 2D in vo, each in or out; the table adds
 # each one's main effect and each pair's interaction.
 design:  # full to empty, so the tables list qk P, qk 2D, vo P, vo 2D

@@ -17,7 +17,7 @@ seeds: [0, 1, 2]
 # vo_KRt is PRoPE (P+2D on both streams); vo_2D is Table 3's None (no camera in vo). No rope here.
 references: [vo_KRt, vo_2D]
 metric: l1
-ema: 0  # 800-step runs: the paper's 0.95 per 1k iterations would only add lag
+ema: 0  # 1,300-step runs: the paper's 0.95 per 1k iterations would only add lag
 # The eight vo with +2D are a 2^3 factorial in K, R and t (vo_2D has none; vo_none, without the
 # 2D RoPE, is outside it): the table adds each part's main effect and each pair's interaction.
 design:
