@@ -308,6 +308,18 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
     moved.write_text("".join(json.dumps(row) + "\n" for row in rows))
     with pytest.raises(ValueError, match=r"rope-seed0 was trained for 3 steps, .* asks for 2 now"):
         run_study(study, elsewhere, results=moved, progress=False)
+
+    # Finished folders missing from the record (here all of it: it was moved away) are recorded
+    # before anything trains, so a study stopped while training keeps them.
+    def stopped_at_once(study, run):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(study_module, "train_run", stopped_at_once)
+    with pytest.raises(KeyboardInterrupt):
+        run_study(study, out, jobs=1, progress=False)
+    assert [r["run"] for r in read_jsonl(out / "results.jsonl")] == [
+        "trajectory-orbit/prope-seed0", "trajectory-orbit/rope-seed0",
+    ]  # fmt: skip
     stored = out / "trajectory-orbit" / "prope-seed0" / "config.yaml"
     stored.write_text(stored.read_text().replace("lr: 0.001", "lr: 0.002", 1))
     (out / "results.jsonl").unlink(missing_ok=True)

@@ -380,9 +380,9 @@ def run_study(
 ) -> dict:
     """Train what is neither finished nor recorded (unless ``train`` is false: then only what
     is there is evaluated, e.g. while another process trains), evaluate every finished
-    checkpoint, record the runs in ``results`` (default ``<out>/results.jsonl``; each run as
-    soon as it finishes, so a study stopped halfway keeps every finished run), write the table
-    and figures."""
+    checkpoint, record the runs in ``results`` (default ``<out>/results.jsonl``; finished
+    folders missing from it before anything trains, then each run as soon as it finishes, so a
+    study stopped halfway keeps every finished run), write the table and figures."""
     from tqdm.auto import tqdm
 
     out = Path(out)
@@ -400,7 +400,15 @@ def run_study(
         recorded[_key(run, out)] = collect_result(run, out, study.metric)
         _write_results(results, recorded)
 
-    failed, fresh = [], set()
+    # Finished folders missing from the record (moved in, or left by a study stopped before it
+    # recorded them) are recorded before anything trains, so a study stopped while training
+    # keeps them.
+    fresh = set()
+    unrecorded = [r for r in runs if is_complete(r) and _key(r, out) not in recorded]
+    for run in tqdm(unrecorded, desc="recording", disable=not progress or not unrecorded):
+        record(run)
+        fresh.add(_key(run, out))
+    failed = []
     bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc="runs", disable=not progress)
     with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
         for future in as_completed([pool.submit(train_run, study, r) for r in todo]):
