@@ -235,12 +235,15 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
             time.sleep(0.1)
         raise KeyboardInterrupt  # the machine goes away after the orbit level
 
-    monkeypatch.setattr(study_module, "train_run", stopped_after_the_orbit_runs)
-    with pytest.raises(KeyboardInterrupt):
-        run_study(study, out, jobs=1, progress=False)
-    assert [r["run"] for r in read_jsonl(out / "results.jsonl")] == [
-        "trajectory-orbit/prope-seed0", "trajectory-orbit/rope-seed0",
-    ]  # fmt: skip
+    orbit_runs = ["trajectory-orbit/prope-seed0", "trajectory-orbit/rope-seed0"]
+
+    def recorded_when_stopped(stopping_train_run) -> list[str]:
+        monkeypatch.setattr(study_module, "train_run", stopping_train_run)
+        with pytest.raises(KeyboardInterrupt):
+            run_study(study, out, jobs=1, progress=False)
+        return [r["run"] for r in read_jsonl(out / "results.jsonl")]
+
+    assert recorded_when_stopped(stopped_after_the_orbit_runs) == orbit_runs
     monkeypatch.setattr(study_module, "train_run", train_run)
     result = run_study(study, out, jobs=2, progress=False)
     assert len(result["failed"]) == 2 and all("broken" in f for f in result["failed"])
@@ -267,10 +270,7 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
     # and the table is the same.
     record = out / "results.jsonl"
     rows = [json.loads(line) for line in record.read_text().splitlines()]
-    assert [r["run"] for r in rows] == [
-        "trajectory-orbit/prope-seed0",
-        "trajectory-orbit/rope-seed0",
-    ]
+    assert [r["run"] for r in rows] == orbit_runs
     assert rows[1]["scores"][-1][0] == 2 and "val" not in rows[1]["settings"][0]
     # Each row says where its run trained; the table says it too.
     assert [m["step"] for m in rows[1]["machines"]] == [0]
@@ -314,12 +314,7 @@ def test_a_toy_study_end_to_end_and_again(tmp_path, monkeypatch):
     def stopped_at_once(study, run):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(study_module, "train_run", stopped_at_once)
-    with pytest.raises(KeyboardInterrupt):
-        run_study(study, out, jobs=1, progress=False)
-    assert [r["run"] for r in read_jsonl(out / "results.jsonl")] == [
-        "trajectory-orbit/prope-seed0", "trajectory-orbit/rope-seed0",
-    ]  # fmt: skip
+    assert recorded_when_stopped(stopped_at_once) == orbit_runs
     stored = out / "trajectory-orbit" / "prope-seed0" / "config.yaml"
     stored.write_text(stored.read_text().replace("lr: 0.001", "lr: 0.002", 1))
     (out / "results.jsonl").unlink(missing_ok=True)
