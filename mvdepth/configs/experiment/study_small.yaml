@@ -1,6 +1,6 @@
 # @package _global_
-# One run of the small CPU PE study (mvdepth/configs/study/small_cpu.yaml), 5.6-5.7 minutes on
-# one core of a 2-core AMD EPYC, two runs at a time:
+# One run of the small CPU PE study (mvdepth/configs/study/small_cpu.yaml), 5.2-6.9 minutes on
+# one core of a 2-core AMD EPYC, two runs at a time (BENCHMARKS.md):
 #   OMP_NUM_THREADS=1 mvdepth-train experiment=study_small pe=prope seed=0
 # The camera-informative setting: orbits whose relative baseline (camera step / distance to
 # the scene) is drawn per sample over 20x, so the normalised depth scale is in the cameras and
