@@ -315,8 +315,7 @@ def read_results(path: Path, runs: list[RunSpec], out: Path) -> dict[str, RunRes
             changed = sorted(set(result.settings) ^ set(run.settings))
             raise ValueError(
                 f"{path}: the row of {result.run} was trained with other settings than the "
-                f"study asks for now ({', '.join(changed)}); remove the row (and its run "
-                "folder) to train it again, or write the study elsewhere (--out, --results)"
+                f"study asks for now ({', '.join(changed)}); {_REFUSED}"
             )
         source = f"{path}: the row of {result.run}"
         if result.config is not None:
