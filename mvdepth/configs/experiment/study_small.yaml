@@ -6,12 +6,11 @@
 # the scene) is drawn per sample over 20x, so the normalised depth scale is in the cameras and
 # not in any one image. 4 views of 112 x 112 (8 x 8 patches), width 64 in one head of 64 (the
 # paper's head dim, so every encoding has its full per-head layout) and the paper's frozen
-# backbone: proxy_controls' frozen_backbone level learned as well as the trainable one and a run
-# is 40 % faster (docs/study-small-cpu.md shows both; the trainable variant is
-# model.backbone.trainable=all). 1,300 steps with the learning rate decaying over the last 90 %:
-# the length that fits the 6-minute budget, at which PRoPE ends under half the mean-depth L1 on
-# 5 of 5 seeds (800 steps, the first version, left it at that line; docs/study-small-cpu.md,
-# "Which length"). The study sets pe, seed, run_dir and any factor's overrides.
+# backbone: it learned as well as the trainable one (proxy_controls' trainable_backbone level,
+# model.backbone.trainable=all; docs/study-small-cpu.md shows both). 1,300 steps with the
+# learning rate decaying over the last 90 %: the length that fits the 6-minute budget, at which
+# PRoPE ends under half the mean-depth L1 on 5 of 5 seeds (800 steps, the first version, left it
+# at that line; docs/study-small-cpu.md, "Which length"). The study sets pe, seed, run_dir and any factor's overrides.
 defaults:
   - override /model: tiny
   - override /pe: rope
