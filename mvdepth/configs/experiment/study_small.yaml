@@ -10,7 +10,8 @@
 # model.backbone.trainable=all; docs/study-small-cpu.md shows both). 1,300 steps with the
 # learning rate decaying over the last 90 %: the length that fits the 6-minute budget, at which
 # PRoPE ends under half the mean-depth L1 on 5 of 5 seeds (800 steps, the first version, left it
-# at that line; docs/study-small-cpu.md, "Which length"). The study sets pe, seed, run_dir and any factor's overrides.
+# at that line; docs/study-small-cpu.md, "Which length"). The study sets pe, seed, run_dir and
+# any factor's overrides.
 defaults:
   - override /model: tiny
   - override /pe: rope
