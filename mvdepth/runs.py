@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from mvdepth.errors import UserError
 from mvdepth.utils.io import append_jsonl, atomic_path, read_jsonl, write_text_atomic
 from mvdepth.utils.machine import machine_info
 
@@ -131,7 +132,7 @@ class RunDir:
 # --- checkpoints --------------------------------------------------------------------------------
 
 
-class RunLockedError(RuntimeError):
+class RunLockedError(UserError, RuntimeError):
     """Another live process writes this run directory."""
 
 
@@ -227,7 +228,7 @@ def list_checkpoints(folder: str | Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
-class CorruptCheckpointError(ValueError):
+class CorruptCheckpointError(UserError, ValueError):
     """A checkpoint file cannot be read or is not a complete mvdepth checkpoint."""
 
 
@@ -299,7 +300,7 @@ def set_rng_state(state: dict) -> None:
 # --- resume integrity ---------------------------------------------------------------------------
 
 
-class ResumeMismatchError(ValueError):
+class ResumeMismatchError(UserError, ValueError):
     """The requested config trains something other than the checkpoint to resume."""
 
 

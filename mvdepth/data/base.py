@@ -32,6 +32,7 @@ from mvdepth.data.index import (
 )
 from mvdepth.data.sampling import sample_overlap, sample_random, sample_window
 from mvdepth.data.transforms import ColorJitter, View, crop_and_resize, resolve_item_key
+from mvdepth.errors import UserError
 from mvdepth.geometry import normalize_scene
 from mvdepth.geometry.camera import ROTATION_TOLERANCE
 
@@ -43,7 +44,7 @@ SPLITS_DIR = Path(__file__).resolve().parents[2] / "datasets"
 SAMPLING_MODES = ("random", "window", "overlap")
 
 
-class DataQualityError(RuntimeError):
+class DataQualityError(UserError, RuntimeError):
     """Too many samples of one dataset were unusable: the data or its layout is wrong."""
 
 

@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from mvdepth.errors import UserError
 from mvdepth.geometry.camera import ROTATION_TOLERANCE
 from mvdepth.geometry.conventions import (
     from_opengl_camera_to_world,
@@ -89,7 +90,7 @@ __all__ = [
 _HALF_PIXEL = 0.5
 
 
-class CameraFormatError(ValueError):
+class CameraFormatError(UserError, ValueError):
     """A camera file is malformed or describes cameras mvdepth cannot use.
 
     The message names the file and, where it applies, the image or camera at fault.

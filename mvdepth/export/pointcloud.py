@@ -16,12 +16,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mvdepth.errors import UserError
 from mvdepth.geometry import camera_centers, denormalize_points, depth_to_world_points
 from mvdepth.geometry.conventions import look_at
 from mvdepth.utils.io import write_bytes_atomic
 
 
-class EmptyCloudError(ValueError):
+class EmptyCloudError(UserError, ValueError):
     """No point survived the masks and the confidence filter."""
 
 

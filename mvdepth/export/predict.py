@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 from mvdepth.data.index import BadSample
 from mvdepth.data.readers import read_rgb
 from mvdepth.data.transforms import View, resize, target_shape
+from mvdepth.errors import UserError
 from mvdepth.export.cameras import (
     CameraCheck,
     PosedImage,
@@ -48,8 +49,15 @@ WIDTH_TOLERANCE = 2.0
 :func:`input_width` warns: a model predicts depth well only near the scale it learnt."""
 
 
-class PredictInputError(ValueError):
+class PredictInputError(UserError, ValueError):
     """Images and cameras do not fit together."""
+
+
+def output_stem(name: str) -> Path:
+    """Where a view's outputs go, relative to ``--out`` and without a suffix: view ``name``'s
+    depth is ``<out>/depth/<output_stem(name)>.npy`` (the one home of this mapping; the viewer
+    reads predictions back through it)."""
+    return Path(name).with_suffix("")
 
 
 def input_width(cfg, width: int | None = None) -> tuple[int, str | None]:
@@ -366,7 +374,7 @@ def write_prediction(
         unit="view",
         disable=len(prediction.names) < 8,
     ):
-        stem = Path(name).with_suffix("")
+        stem = output_stem(name)
         for folder, array in (("depth", depth), ("confidence", confidence)):
             path = out / folder / f"{stem}.npy"
             path.parent.mkdir(parents=True, exist_ok=True)

@@ -52,7 +52,7 @@ class Scene:
 def prediction_scene(folder: str | Path) -> Scene:
     """The prediction in a ``mvdepth-predict`` output folder (its ``prediction.json`` names
     the images, the cameras and the views)."""
-    from mvdepth.export.predict import load_posed_views
+    from mvdepth.export.predict import load_posed_views, output_stem
 
     folder = Path(folder)
     record_path = folder / "prediction.json"
@@ -64,7 +64,7 @@ def prediction_scene(folder: str | Path) -> Scene:
     if missing:
         raise FileNotFoundError(f"{record_path}: views {missing[:3]} are no longer in the images")
     names = list(record["views"])
-    stems = [Path(name).with_suffix("") for name in names]
+    stems = [output_stem(name) for name in names]
     return Scene(
         label="prediction",
         names=names,

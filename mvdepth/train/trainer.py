@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 
 from mvdepth.config import data_entries, options_of
 from mvdepth.data import DynamicBatchSampler, MixtureDataset, build_dataset, collate_views
+from mvdepth.errors import UserError
 from mvdepth.geometry import validate_cameras
 from mvdepth.runs import (
     CorruptCheckpointError,
@@ -54,7 +55,7 @@ from mvdepth.validation import build_val_sets, evaluate_dataset
 logger = logging.getLogger(__name__)
 
 
-class NonFiniteError(RuntimeError):
+class NonFiniteError(UserError, RuntimeError):
     """Too many steps in a row had a non-finite loss or gradient."""
 
 
