@@ -151,6 +151,37 @@ def test_co3d_selection_options(tmp_path):
     assert len(default) == 2 and "banana" in default.full_index.skipped
 
 
+def test_co3d_frame_without_sequence_name_drops_its_sequence_not_the_category(tmp_path, caplog):
+    """Before, one frame annotation without ``sequence_name`` (a KeyError) dropped the whole
+    category. Now a frame whose image path names its sequence takes only that sequence with it
+    (a sequence lacking a frame, as with any malformed frame); one that names no sequence at
+    all is left out alone; both are counted, named by the annotation file."""
+    import gzip
+
+    fx.write_co3d(tmp_path / "co3d", sequences={"110_13051_23361": 5, "112_7_9": 5})
+    annotations = tmp_path / "co3d" / "apple" / "frame_annotations.jgz"
+    with gzip.open(annotations, "rt") as f:
+        frames = json.load(f)
+    (broken,) = (i for i, f in enumerate(frames) if f["sequence_name"] == "112_7_9"
+                 and f["frame_number"] == 2)  # fmt: skip
+    del frames[broken]["sequence_name"]
+    frames.append({"frame_number": 9, "image": {"size": [48, 64]}})  # no sequence, no path
+    with gzip.open(annotations, "wt") as f:
+        json.dump(frames, f)
+    with caplog.at_level("WARNING", logger="mvdepth"):
+        dataset = make("co3d", tmp_path / "co3d", tmp_path, categories=["apple"], min_frames=2)
+    assert dataset.index.scenes == ["apple/110_13051_23361"]
+    skipped = dataset.full_index.skipped
+    assert f"frame annotation #{broken} has no sequence_name" in skipped["apple/112_7_9"]
+    assert str(annotations) in skipped["apple/112_7_9"]
+    (unnamed,) = (reason for scene, reason in skipped.items() if "without" in scene)
+    assert str(annotations) in unnamed and "1 frame annotations without a sequence_name" in unnamed
+    assert f"#{len(frames) - 1}" in unnamed
+    assert "apple" not in skipped  # the category itself is indexed
+    warned = [r.getMessage() for r in caplog.records if "skipping apple/112_7_9" in r.getMessage()]
+    assert warned and str(annotations) in warned[0]
+
+
 def test_arkitscenes_layouts_folds_and_portrait(tmp_path):
     raw, truths = arkit(tmp_path / "raw", layout="raw")
     assert raw.layout == "raw" and raw.index[0].info["turns"] == 0
@@ -193,6 +224,29 @@ def test_megasynth_sky_sentinel_and_prefixes(tmp_path):
     opaque = make("megasynth", tmp_path / "mega", tmp_path, opaque_only=True)
     frame = opaque.read_frame(opaque.index[0], 0)
     assert frame.depth[-1, -1] == 0 and frame.depth[-2, -2] > 0
+
+
+def test_megasynth_indexes_each_scene_once_through_symlinks(tmp_path, caplog):
+    """A link back up the tree (``root/loop -> root``) or a second link to a scene folder
+    reached the same scenes again (each indexed twice, the second under the link's name); now
+    every real folder is indexed once, under its path without links. A link to data outside the
+    root still counts."""
+    import os
+
+    root = tmp_path / "mega"
+    inside = fx.write_megasynth(root, count=3)
+    outside = fx.write_megasynth(
+        tmp_path / "elsewhere", "ffffffff-0000-4000-8000-000000000002", count=3, seed=1
+    )
+    os.symlink(tmp_path / "elsewhere" / "split_0", root / "split_1")  # data on another disk
+    os.symlink(".", root / "loop")  # loop/split_0/<uuid>/hanwen: the same scene again
+    os.symlink(inside.scene, root / "split_0" / "alias")  # split_0/alias/hanwen: again
+    with caplog.at_level("WARNING", logger="mvdepth"):
+        dataset = make("megasynth", root, tmp_path)
+    assert sorted(dataset.index.scenes) == sorted([inside.scene, outside.scene])
+    folders = sorted(dataset.index[i].info["folder"] for i in range(len(dataset)))
+    assert folders == [f"split_0/{inside.scene}/hanwen", f"split_1/{outside.scene}/hanwen"]
+    assert any("reached again through symlinks" in r.getMessage() for r in caplog.records)
 
 
 def corrupt(path, mode):

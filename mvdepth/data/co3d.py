@@ -46,6 +46,44 @@ def clip_top_percentile(depth: np.ndarray, percentile: float) -> np.ndarray:
     return depth
 
 
+UNNAMED_FRAMES = "<frames without sequence_name>"
+"""The skipped-scene name under which a category's frame annotations that name no sequence (and
+whose image path names none either) are counted in the index."""
+
+
+def _sequence_name(annotation: dict) -> str | None:
+    """An annotation's ``sequence_name`` when it is a non-empty string (else ``None``)."""
+    name = annotation.get("sequence_name")
+    return name if isinstance(name, str) and name else None
+
+
+def _group_by_sequence(
+    category: str, frames: list
+) -> tuple[dict[str, list[dict]], dict[str, str], list[int]]:
+    """A category's frame annotations by sequence; the sequences that lose a frame, with the
+    reason; and the positions of the frames that name no sequence at all.
+
+    A frame without a ``sequence_name`` is dropped alone (before, one dropped the whole
+    category). When its image path (``<category>/<sequence>/images/...``) names its sequence,
+    that sequence lacks a frame and is left out, as a sequence with any malformed frame is."""
+    groups: dict[str, list[dict]] = {}
+    bad: dict[str, str] = {}
+    unnamed: list[int] = []
+    for i, frame in enumerate(frames):
+        name = _sequence_name(frame) if isinstance(frame, dict) else None
+        if name is not None:
+            groups.setdefault(name, []).append(frame)
+            continue
+        image = frame.get("image") if isinstance(frame, dict) else None
+        path = image.get("path") if isinstance(image, dict) else None
+        parts = Path(path).parts if isinstance(path, str) else ()
+        if len(parts) >= 3 and parts[0] == category:
+            bad.setdefault(parts[1], f"frame annotation #{i} has no sequence_name")
+        else:
+            unnamed.append(i)
+    return groups, bad, unnamed
+
+
 class CO3DDataset(MultiViewDataset):
     """CO3D v2 (see the module docstring).
 
@@ -93,6 +131,9 @@ class CO3DDataset(MultiViewDataset):
 
     def index_options(self) -> dict:
         return {
+            # 2: a frame without sequence_name no longer drops its whole category; a new cache
+            # key, so that indices built before re-read the categories they dropped.
+            "revision": 2,
             "categories": list(self.categories),
             "min_frames": self.min_frames,
             "set_list": self.set_list,
@@ -115,10 +156,11 @@ class CO3DDataset(MultiViewDataset):
         annotations = folder / "frame_annotations.jgz"
         if not annotations.exists():
             raise BadSample(f"{annotations} not found")
-        by_sequence: dict[str, list[dict]] = {}
         with naming(annotations):
-            for frame in read_json(annotations):
-                by_sequence.setdefault(frame["sequence_name"], []).append(frame)
+            frames = read_json(annotations)
+            if not isinstance(frames, list):
+                raise BadSample(f"{annotations}: not a list of frame annotations")
+        by_sequence, bad, unnamed = _group_by_sequence(category, frames)
         lists: dict[str, set[str]] = {}
         if self.set_list is not None:
             path = folder / "set_lists" / f"set_lists_{self.set_list}.json"
@@ -130,9 +172,29 @@ class CO3DDataset(MultiViewDataset):
             path = folder / "sequence_annotations.jgz"
             with naming(path):
                 for seq in read_json(path):
-                    quality[seq["sequence_name"]] = float(seq.get("viewpoint_quality_score") or 0)
-        entries = []
+                    # An entry that names no sequence scores none (not the whole category).
+                    if isinstance(seq, dict) and _sequence_name(seq) is not None:
+                        score = float(seq.get("viewpoint_quality_score") or 0)
+                        quality[seq["sequence_name"]] = score
+        entries: list[SceneEntry | SkippedScene] = []
+        if unnamed:
+            # A frame without a sequence_name is left out on its own; its sequence, when its
+            # image path names it, goes with it (as for any malformed frame) below.
+            numbers = ", ".join(f"#{i}" for i in unnamed[:5]) + (
+                ", ..." if len(unnamed) > 5 else ""
+            )
+            entries.append(
+                SkippedScene(
+                    f"{category}/{UNNAMED_FRAMES}",
+                    f"{annotations}: {len(unnamed)} frame annotations without a sequence_name "
+                    f"left out ({numbers} in the file)",
+                )
+            )
+        for sequence, reason in sorted(bad.items()):
+            entries.append(SkippedScene(f"{category}/{sequence}", f"{annotations}: {reason}"))
         for sequence, frames in sorted(by_sequence.items()):
+            if sequence in bad:
+                continue
             if len(frames) < self.min_frames:
                 continue
             if self.min_quality is not None and quality.get(sequence, 0.0) <= self.min_quality:

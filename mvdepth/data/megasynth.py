@@ -11,6 +11,8 @@ scene-normalised ones (the scene fits ``[-1, 1]``), not metres.
 
 from __future__ import annotations
 
+import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,8 @@ from mvdepth.data.base import Frame, MultiViewDataset
 from mvdepth.data.index import BadSample, SceneEntry
 from mvdepth.data.readers import read_exr_channel, read_json, read_rgb_of_size
 from mvdepth.geometry.conventions import pinhole
+
+logger = logging.getLogger(__name__)
 
 SKY_DEPTH = 1e6
 """Depths at or above this are the renderer's no-hit sentinel (1e10), not surfaces."""
@@ -62,12 +66,27 @@ class MegaSynthDataset(MultiViewDataset):
         super().__init__(root, split, **common)
 
     def scene_keys(self) -> list[str]:
-        # Scene folders sit 2-4 levels deep depending on the archive; the uuid is unique.
-        found = {}
+        """Every scene folder once: ``opencv_cameras.json`` 1-4 levels under the root (the
+        archives differ), each real folder under one key however many paths reach it through
+        symlinks (a link back up the tree would otherwise index its scenes twice)."""
+        root = os.path.realpath(self.root)
+        found: dict[str, str] = {}  # real folder -> its key
+        hits = 0
         for depth in range(1, 5):
-            for path in self.root.glob("/".join(["*"] * depth) + "/opencv_cameras.json"):
-                found.setdefault(str(path.parent.relative_to(self.root)), None)
-        return sorted(found)
+            for path in sorted(self.root.glob("/".join(["*"] * depth) + "/opencv_cameras.json")):
+                hits += 1
+                key = str(path.parent.relative_to(self.root))
+                real = os.path.realpath(path.parent)
+                # The path without links wins; else the first (shallowest) one found.
+                if real not in found or real == os.path.join(root, key):
+                    found[real] = key
+        if hits > len(found):
+            logger.warning(
+                "%s: %d scene folders under %s are reached again through symlinks; each is "
+                "indexed once",
+                self.name, hits - len(found), self.root,
+            )  # fmt: skip
+        return sorted(found.values())
 
     def index_sources(self, key: str) -> list[Path]:
         return [self.root / key / "opencv_cameras.json"]

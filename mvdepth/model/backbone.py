@@ -14,6 +14,7 @@ keep DINOv2 frozen (``none``).
 
 from __future__ import annotations
 
+import re
 import warnings
 from pathlib import Path
 
@@ -21,6 +22,8 @@ import timm
 import torch
 from timm.models.vision_transformer import checkpoint_filter_fn
 from torch import Tensor, nn
+
+from mvdepth.errors import ConfigError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -39,22 +42,70 @@ DINOV2_MODELS = {
 """Short names -> timm model names (Meta's checkpoints are ``dinov2_<short>_pretrain.pth``)."""
 
 
-def load_state_dict_file(path: str | Path) -> dict[str, Tensor]:
-    """Read a ``.safetensors`` or torch checkpoint into a flat state dict (CPU tensors)."""
+def load_state_dict_file(path: str | Path, key: str | None = None) -> dict[str, Tensor]:
+    """Read a ``.safetensors`` or torch checkpoint into a flat state dict (CPU tensors).
+
+    ``torch.load`` runs with ``weights_only=True``: no code from the file ever runs. A file that
+    is not a state dict (a text file, a Git LFS pointer, a pickled model object, a truncated
+    download) raises :class:`~mvdepth.errors.ConfigError` naming the file and ``key``, the
+    config key that gave it (``model.backbone.weights``)."""
     path = Path(path)
+    given = f" (given as {key})" if key else ""
     if not path.is_file():
-        raise FileNotFoundError(f"weights file not found: {path}")
+        raise FileNotFoundError(f"weights file not found: {path}{given}")
     if path.suffix == ".safetensors":
+        from safetensors import SafetensorError
         from safetensors.torch import load_file
 
-        return load_file(str(path))
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    for key in ("model", "state_dict"):
-        if isinstance(state, dict) and isinstance(state.get(key), dict):
-            state = state[key]
-    if not isinstance(state, dict):
-        raise ValueError(f"{path}: expected a state dict, found {type(state).__name__}")
+        try:
+            return load_file(str(path))
+        except SafetensorError as error:
+            raise _not_a_state_dict(path, given, f"safetensors: {error}") from None
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except OSError:
+        raise  # unreadable (permissions, disk): the OS's message names the file
+    except Exception as error:  # torch.load on foreign bytes fails in many types
+        raise _not_a_state_dict(path, given, _load_failure(path, error)) from None
+    for name in ("model", "state_dict"):
+        if isinstance(state, dict) and isinstance(state.get(name), dict):
+            state = state[name]
+    if not isinstance(state, dict) or not all(torch.is_tensor(v) for v in state.values()):
+        found = f"a {type(state).__name__}" if not isinstance(state, dict) else "non-tensors"
+        raise _not_a_state_dict(path, given, f"it holds {found}, not a mapping of names to tensors")
     return state
+
+
+BACKBONE_KEY = "model.backbone.weights"
+"""The config key that names the backbone's checkpoint (named in its errors)."""
+
+
+def _not_a_state_dict(path: Path, given: str, why: str) -> ConfigError:
+    hint = (
+        "; give a DINOv2 checkpoint such as Meta's dinov2_vitl14_reg4_pretrain.pth, a "
+        ".safetensors file, 'timm' or none"
+        if BACKBONE_KEY in given
+        else ""
+    )
+    return ConfigError(f"{path}{given} is not a PyTorch state dict ({why}){hint}")
+
+
+def _load_failure(path: Path, error: Exception) -> str:
+    """Why ``torch.load`` refused ``path``, in one clause and without torch's advice to load it
+    with ``weights_only=False`` (which would run code from the file)."""
+    with open(path, "rb") as f:
+        head = f.read(64)
+    if head.startswith(b"version https://git-lfs"):
+        return "a Git LFS pointer, not the file: fetch it with git lfs pull"
+    found = re.findall(r"GLOBAL (\S+) was not an allowed global", str(error))
+    if found:
+        return (
+            f"it pickles the Python object {found[0]}, which would run code when loaded; save "
+            "the model's state_dict() instead"
+        )
+    if not head:
+        return "the file is empty"
+    return f"torch.load cannot read it: {type(error).__name__}"
 
 
 class DinoBackbone(nn.Module):
@@ -127,12 +178,16 @@ class DinoBackbone(nn.Module):
 
     def load_weights(self, path: str | Path) -> None:
         """Load a DINOv2 (Meta or timm naming) checkpoint; every key must match."""
-        state = checkpoint_filter_fn(load_state_dict_file(path), self.vit)
+        state = load_state_dict_file(path, key=BACKBONE_KEY)
+        state = checkpoint_filter_fn(state, self.vit)
         try:
             self.vit.load_state_dict(state, strict=True)
         except RuntimeError as error:
             name = self.vit.default_cfg.get("architecture")
-            raise ValueError(f"{path}: does not match backbone {name}: {error}") from None
+            message = " ".join(str(error).split())
+            raise ConfigError(
+                f"{path} ({BACKBONE_KEY}) does not match backbone {name}: {message}"
+            ) from None
 
     def train(self, mode: bool = True) -> DinoBackbone:
         """Stay in eval mode (DINOv2's layers behave the same either way; frozen or not)."""
