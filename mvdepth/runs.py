@@ -21,6 +21,7 @@ trains the same thing: :func:`check_resume` refuses every other difference, nami
 from __future__ import annotations
 
 import json
+import os
 import random
 import re
 from collections.abc import Mapping, Sequence
@@ -129,6 +130,81 @@ class RunDir:
         return cls(parent.parent if parent.name == "checkpoints" else parent)
 
 
+# --- the run directory's lifecycle --------------------------------------------------------------
+
+OVERWRITE = "overwrite"
+"""``resume=overwrite``: move an existing run aside (:func:`move_aside`) and start afresh."""
+
+_RUN_MARKERS = ("checkpoints", "metrics.jsonl", "model.safetensors", "machines.jsonl")
+
+
+class RunDirError(UserError, ValueError):
+    """``run_dir`` cannot be used as asked: it names a file, is empty, is not writable, or is a
+    folder of something else; or it holds a run that the request would overwrite."""
+
+
+def run_dir_state(root: str | Path) -> str:
+    """``"new"`` (absent, or empty but for a lock file) or ``"run"`` (a ``config.yaml`` beside a
+    run's files); raises :class:`RunDirError` for a file, and for a folder that holds anything
+    else, naming what is there, so a mistyped ``run_dir`` never writes into a user's folder."""
+    root = Path(root)
+    if not root.exists():
+        return "new"
+    if not root.is_dir():
+        raise RunDirError(f"run_dir {root} is a file, not a folder")
+    entries = sorted(p.name for p in root.iterdir() if p.name != ".lock")
+    if not entries:
+        return "new"
+    if "config.yaml" in entries and any(name in entries for name in _RUN_MARKERS):
+        return "run"
+    shown = ", ".join(entries[:5]) + (f" and {len(entries) - 5} more" if len(entries) > 5 else "")
+    raise RunDirError(
+        f"run_dir {root} is not empty and is not an mvdepth run (it holds {shown}); choose "
+        "another run_dir or empty this one"
+    )
+
+
+def check_run_dir(run_dir, resume) -> str:
+    """Refuse what would lose a run or write where it should not, before anything is written:
+    an empty ``run_dir``, one that is not writable, a folder that is not a run
+    (:func:`run_dir_state`), and ``resume=null`` on an existing run (``resume=auto`` continues
+    it, ``resume=overwrite`` moves it aside). Returns :func:`run_dir_state`."""
+    if run_dir is None or not str(run_dir).strip():
+        raise RunDirError("run_dir is empty: name the folder of the run (run_dir=runs/my-run)")
+    root = Path(str(run_dir))
+    state = run_dir_state(root)
+    existing = root if root.exists() else next(p for p in root.parents if p.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise RunDirError(f"run_dir {root}: {existing} is not a writable folder")
+    if state == "run" and resume in (None, "", "none", "null"):
+        run = RunDir(root)
+        saved = run.list_checkpoints()
+        at = f"step {checkpoint_step(saved[-1])}" if saved else "no checkpoint yet"
+        raise RunDirError(
+            f"run_dir {root} already holds a run ({at}{', finished' if run.complete else ''}); "
+            f"resume=auto continues it, resume={OVERWRITE} moves it aside and starts afresh, "
+            "or choose another run_dir"
+        )
+    return state
+
+
+def move_aside(root: str | Path) -> Path:
+    """Rename the run ``root`` to ``<root>.replaced-<UTC time>`` beside it (nothing is deleted)
+    while holding its lock, so no live trainer's run is moved; returns the new path."""
+    import time
+
+    root = Path(root)
+    with RunLock(root):
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+        target = root.with_name(f"{root.name}.replaced-{stamp}")
+        counter = 1
+        while target.exists():
+            counter += 1
+            target = root.with_name(f"{root.name}.replaced-{stamp}-{counter}")
+        root.rename(target)
+    return target
+
+
 # --- checkpoints --------------------------------------------------------------------------------
 
 
@@ -152,7 +228,6 @@ class RunLock:
 
     def acquire(self) -> RunLock:
         import fcntl
-        import os
         import socket
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -232,16 +307,59 @@ class CorruptCheckpointError(UserError, ValueError):
     """A checkpoint file cannot be read or is not a complete mvdepth checkpoint."""
 
 
-def read_checkpoint(path: str | Path) -> dict:
-    """A training checkpoint's state; :class:`CorruptCheckpointError` naming the file for a
-    truncated, garbled or incomplete one (whatever ``torch.load`` raised is in the message)."""
+class UnsafeCheckpointError(UserError, ValueError):
+    """A ``.pt`` file holds Python objects that would run code when unpickled: it is refused,
+    never loaded (mvdepth checkpoints hold only tensors, numbers, strings and containers)."""
+
+
+def _legacy_numpy_globals() -> list:
+    """What a checkpoint of mvdepth before 0.2 holds besides tensors: numpy's RNG state, one
+    ``uint32`` array. Rebuilding an array of a plain dtype runs no code from the file, so these
+    few globals are allowed (the ``numpy.core`` name is numpy 1's spelling of the same function)."""
+    from numpy._core.multiarray import _reconstruct
+
+    return [
+        _reconstruct, (_reconstruct, "numpy.core.multiarray._reconstruct"), np.ndarray, np.dtype,
+        type(np.dtype(np.uint32)),
+    ]  # fmt: skip
+
+
+def load_pt(path: str | Path, *, mmap: bool = False):
+    """``torch.load`` of a checkpoint without ever running code from it: ``weights_only=True``
+    (tensors, numbers, strings, containers), plus the numpy array type of older mvdepth
+    checkpoints (:func:`_legacy_numpy_globals`). Any other object in the file raises
+    :class:`UnsafeCheckpointError` naming the file and the object; an unreadable file raises
+    :class:`CorruptCheckpointError`."""
+    import pickle
+
     path = Path(path)
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as error:  # EOFError, UnpicklingError, zip errors, RuntimeError...
+        with torch.serialization.safe_globals(_legacy_numpy_globals()):
+            return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+    except pickle.UnpicklingError as error:
+        found = re.findall(r"Unsupported global: GLOBAL (\S+)", str(error))
+        if found:
+            raise UnsafeCheckpointError(
+                f"{path}: refused, it holds the Python object {found[0]}, which would run code "
+                "when loaded (an mvdepth checkpoint holds only tensors and numbers); do not use "
+                "files of unknown origin"
+            ) from None
+        raise CorruptCheckpointError(f"{path}: unreadable checkpoint ({error})") from error
+    except FileNotFoundError:
+        raise
+    except Exception as error:  # truncated, garbled, not a zip: torch raises many kinds
+        message = " ".join(str(error).split())
         raise CorruptCheckpointError(
-            f"{path}: unreadable checkpoint ({type(error).__name__}: {error})"
+            f"{path}: unreadable checkpoint ({type(error).__name__}: {message})"
         ) from error
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """A training checkpoint's state (loaded by :func:`load_pt`: no code from the file runs);
+    :class:`CorruptCheckpointError` naming the file for a truncated, garbled or incomplete one,
+    :class:`UnsafeCheckpointError` for one that holds code."""
+    path = Path(path)
+    state = load_pt(path)
     missing = [
         k for k in ("model", "config", "step") if not isinstance(state, dict) or k not in state
     ]
@@ -278,20 +396,33 @@ def resolve_resume(resume: str | None, folder: str | Path) -> Path | None:
 
 
 def rng_state() -> dict:
-    """Every RNG a training step draws from (Python, numpy's global, torch, CUDA)."""
+    """Every RNG a training step draws from (Python, numpy's global, torch, CUDA), in types that
+    ``torch.load(weights_only=True)`` reads back: numpy's state array is stored as a tensor."""
+    algorithm, keys, position, has_gauss, cached = np.random.get_state()  # noqa: NPY002
     state = {
         "python": random.getstate(),
-        "numpy": np.random.get_state(),  # noqa: NPY002 (third-party code may use it)
+        # Third-party code may draw from numpy's global generator.
+        "numpy": {
+            "algorithm": str(algorithm), "keys": torch.from_numpy(keys.astype(np.int64)),
+            "position": int(position), "has_gauss": int(has_gauss), "cached": float(cached),
+        },
         "torch": torch.get_rng_state(),
-    }
+    }  # fmt: skip
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
 
 
 def set_rng_state(state: dict) -> None:
+    """Restore :func:`rng_state` (also the tuple with a numpy array of older checkpoints)."""
     random.setstate(state["python"])
-    np.random.set_state(state["numpy"])  # noqa: NPY002
+    numpy_state = state["numpy"]
+    if isinstance(numpy_state, dict):
+        numpy_state = (
+            numpy_state["algorithm"], numpy_state["keys"].numpy().astype(np.uint32),
+            numpy_state["position"], numpy_state["has_gauss"], numpy_state["cached"],
+        )  # fmt: skip
+    np.random.set_state(numpy_state)  # noqa: NPY002
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
@@ -379,8 +510,8 @@ def check_resume(
         listed = "; ".join(f"{key}: {old!r} -> {new!r}" for key, old, new in differences)
         raise ResumeMismatchError(
             f"{source} was trained with another config ({len(differences)} differing keys: "
-            f"{listed}). Use another run_dir for a different run, resume=null to start this "
-            f"one afresh, or change only {', '.join(RESUMABLE_KEYS)}"
+            f"{listed}). Use another run_dir for a different run, resume={OVERWRITE} to move "
+            f"this one aside and start afresh, or change only {', '.join(RESUMABLE_KEYS)}"
         )
 
 
@@ -452,24 +583,47 @@ def training_mean_depth(path: str | Path) -> float | None:
         if not saved:
             return None
         path = saved[-1]
-    state = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+    state = load_pt(path, mmap=True)
     stats = state.get("depth_stats") if isinstance(state, dict) else None
     if stats is None or float(stats[1]) == 0:
         return None
     return float(stats[0] / stats[1])
 
 
+def safetensors_problem(path: str | Path) -> str | None:
+    """Why a ``.safetensors`` file cannot be loaded (a truncated or garbled file: its header
+    does not cover the file), or ``None`` when it reads; only the header is read."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), "pt"):
+            return None
+    except Exception as error:  # safetensors raises its own SafetensorError for every case
+        return " ".join(str(error).split())
+
+
 def model_file(path: str | Path) -> Path:
     """The weights file that ``path`` stands for: a file as given, a run directory's
-    ``model.safetensors`` if the run finished, else its newest readable checkpoint."""
+    ``model.safetensors`` if the run finished and the file reads (:func:`safetensors_problem`),
+    else its newest readable checkpoint (with a warning naming the unreadable file)."""
+    import warnings
+
     path = Path(path)
     if path.is_dir():
         run = RunDir(path)
-        if run.complete:
+        problem = safetensors_problem(run.model) if run.complete else None
+        if run.complete and problem is None:
             return run.model
         found = newest_intact_checkpoint(run.checkpoints)
         if found is None:
-            raise FileNotFoundError(f"{path}: no model.safetensors and no readable checkpoint")
+            what = (
+                f"an unreadable {run.model.name} ({problem})" if problem else "no model.safetensors"
+            )
+            raise FileNotFoundError(f"{path}: {what} and no readable checkpoint")
+        if problem is not None:
+            warnings.warn(
+                f"{run.model}: unreadable weights ({problem}); using {found[0]}", stacklevel=2
+            )
         return found[0]
     if not path.is_file():
         raise FileNotFoundError(f"model file {path} does not exist")

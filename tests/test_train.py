@@ -136,7 +136,7 @@ def test_atomic_save_keeps_last_k_and_survives_a_crash(tmp_path, monkeypatch):
         save_checkpoint({"step": 5}, tmp_path, 5, keep=2)
     monkeypatch.undo()
     assert resolve_resume("auto", tmp_path).name == "checkpoint-00000004.pt"
-    assert torch.load(resolve_resume("auto", tmp_path), weights_only=False)["step"] == 4
+    assert torch.load(resolve_resume("auto", tmp_path), weights_only=True)["step"] == 4
     assert not list(tmp_path.glob("*.tmp"))
     umask = os.umask(0)
     os.umask(umask)
@@ -301,7 +301,7 @@ def test_nan_guard_skips_counts_and_stops_with_a_checkpoint(tmp_path, monkeypatc
     assert all(torch.isfinite(v).all() for v in after.values())
     assert any(not torch.equal(before[k], after[k]) for k in before)
     saved = list_checkpoints(tmp_path / "checkpoints")
-    assert saved and torch.load(saved[-1], weights_only=False)["step"] == 3
+    assert saved and torch.load(saved[-1], weights_only=True)["step"] == 3
 
 
 def test_non_finite_gradient_skips_the_step(tmp_path, monkeypatch):
@@ -369,7 +369,7 @@ def test_two_cpu_processes_end_with_identical_weights(tmp_path):
         "from mvdepth.config import CONFIG_DIR\n"
         "from mvdepth.train.trainer import Trainer\n"
         "with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base='1.3'):\n"
-        "    cfg = compose('train', overrides=['experiment=demo', f'run_dir={sys.argv[1]}',\n"
+        "    cfg = compose('train', overrides=['experiment=demo', f'run_dir={sys.argv[1]}/run',\n"
         "        'train.steps=3', 'train.tensorboard=false', 'data.image_width=56',\n"
         "        'data.max_images=4', 'data.views=[2,2]', 'data.val.0.items=2',\n"
         "        'data.val.0.image_size=[28,56]', 'resume=null'])\n"
@@ -384,8 +384,8 @@ def test_two_cpu_processes_end_with_identical_weights(tmp_path):
                "--master_port", "29517", str(script), str(tmp_path)]  # fmt: skip
     out = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
-    a = torch.load(tmp_path / "rank0.pt")
-    b = torch.load(tmp_path / "rank1.pt")
+    a = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    b = torch.load(tmp_path / "rank1.pt", weights_only=True)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 

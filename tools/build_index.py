@@ -19,8 +19,10 @@ import logging
 from mvdepth.config import compose
 from mvdepth.data import build_dataset, configured_datasets
 from mvdepth.data.index import index_path
+from mvdepth.utils.cli import one_line_errors
 
 
+@one_line_errors("build_index")
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawTextHelpFormatter

@@ -20,9 +20,11 @@ from mvdepth.config import compose
 from mvdepth.model import build_model
 from mvdepth.model.backbone import load_state_dict_file
 from mvdepth.model.convert import convert_vggt_state_dict
+from mvdepth.utils.cli import one_line_errors
 from mvdepth.utils.io import save_safetensors_atomic
 
 
+@one_line_errors("convert_vggt_checkpoint")
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawTextHelpFormatter

@@ -13,8 +13,10 @@ import torch
 from mvdepth.config import compose
 from mvdepth.model import build_model
 from mvdepth.model.summary import parameter_counts
+from mvdepth.utils.cli import one_line_errors
 
 
+@one_line_errors("count_params")
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument(

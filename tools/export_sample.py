@@ -13,8 +13,10 @@ from pathlib import Path
 from mvdepth.data import DATASETS, build_dataset
 from mvdepth.export.pointcloud import export_cloud, sample_cloud
 from mvdepth.geometry import denormalize_extrinsics
+from mvdepth.utils.cli import one_line_errors
 
 
+@one_line_errors("export_sample")
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dataset", choices=DATASETS, required=True)

@@ -19,8 +19,10 @@ from pathlib import Path
 from mvdepth.data import build_dataset
 from mvdepth.data.base import SPLITS_DIR
 from mvdepth.data.splits import arkitscenes_official_split, sample_split, write_split
+from mvdepth.utils.cli import one_line_errors
 
 
+@one_line_errors("make_splits")
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawTextHelpFormatter

@@ -15,8 +15,10 @@ import argparse
 from pathlib import Path
 
 from mvdepth.eval.curves import load_runs, plot_pe_curves, relative_ema_per, summary_table
+from mvdepth.utils.cli import one_line_errors
 
 
+@one_line_errors("plot_curves")
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawTextHelpFormatter

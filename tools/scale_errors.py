@@ -18,10 +18,12 @@ from pathlib import Path
 
 from mvdepth.eval.scale import scale_errors
 from mvdepth.runs import load_model
+from mvdepth.utils.cli import one_line_errors
 from mvdepth.utils.markdown import markdown_table
 from mvdepth.validation import build_val_sets
 
 
+@one_line_errors("scale_errors")
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

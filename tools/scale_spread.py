@@ -19,6 +19,7 @@ import argparse
 
 from mvdepth.data.statistics import depth_scale_statistics, mean_layout
 from mvdepth.data.synthetic import SyntheticDataset
+from mvdepth.utils.cli import one_line_errors
 from mvdepth.utils.markdown import markdown_table
 
 
@@ -27,6 +28,7 @@ def _range(text: str) -> tuple[float, float]:
     return float(low), float(high or low)
 
 
+@one_line_errors("scale_spread")
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

@@ -38,6 +38,7 @@ from mvdepth.bench.data import SOURCES, bench_data, data_table
 from mvdepth.bench.model import bench_model, model_table
 from mvdepth.bench.predict import bench_predict, predict_table
 from mvdepth.pe import ENCODINGS
+from mvdepth.utils.cli import one_line_errors
 from mvdepth.utils.io import write_text_atomic
 from mvdepth.utils.machine import machine_info
 from mvdepth.utils.markdown import markdown_table
@@ -46,6 +47,7 @@ SUITES = ("model", "attention", "data", "predict")
 CAMERA_PRESETS = [p for p in ENCODINGS if p != "none"]
 
 
+@one_line_errors("mvdepth-benchmark")
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="mvdepth-benchmark",

@@ -6,6 +6,7 @@ defaults:
   - data: synthetic
   - _self_
   - experiment: null
+  - override hydra/job_logging: stdout  # the run's log is the console's: no file of Hydra's
 
 name: default
 seed: 0
@@ -45,7 +46,7 @@ loss:
 
 hydra:
   run:
-    dir: ${run_dir}
+    dir: .  # Hydra creates this folder: run_dir is the trainer's to check and create
   job:
     name: mvdepth-train
     chdir: false

@@ -4,6 +4,10 @@ mvdepth-train experiment=demo
 mvdepth-train experiment=paper_depth pe=dppe_dual seed=1
 accelerate launch --config_file mvdepth/configs/accelerate/8gpu.yaml -m mvdepth.train.cli \
     experiment=...
+
+A user error (a bad override or value, a refused run_dir or resume) ends in one line naming the
+key or file, exit status 2. SIGTERM or Ctrl-C stops after the current step with a checkpoint and
+exit status 75 (:data:`mvdepth.train.stop.STOPPED_STATUS`); the same command resumes.
 """
 
 from __future__ import annotations
@@ -15,6 +19,9 @@ import hydra
 from omegaconf import DictConfig
 
 from mvdepth.config import CONFIG_DIR, GROUPS, group_options
+from mvdepth.utils.cli import one_line_errors
+
+PROG = "mvdepth-train"
 
 
 def usage() -> str:
@@ -39,21 +46,27 @@ def usage() -> str:
     lines += [
         "",
         "Any key of the composed config: train.steps=100 data.val.0.items=8 run_dir=runs/x",
+        "resume=auto (default) continues the run in run_dir; resume=overwrite moves it aside.",
         "mvdepth-train <overrides> --cfg job   prints the composed config; --hydra-help: Hydra's",
     ]
     return "\n".join(lines)
 
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="train")
+@one_line_errors(PROG)  # inside Hydra's app: it would print a traceback for any exception
 def _train(cfg: DictConfig) -> None:
-    from mvdepth.runs import ResumeMismatchError, RunLockedError
+    from mvdepth.train.stop import STOPPED_STATUS
     from mvdepth.train.trainer import train
 
     logging.getLogger("mvdepth").setLevel(logging.INFO)
-    try:
-        summary = train(cfg)
-    except (ResumeMismatchError, RunLockedError) as error:  # refusals: the message says it all
-        raise SystemExit(f"mvdepth-train: {error}") from None
+    summary = train(cfg)
+    if summary.get("stopped"):
+        print(
+            f"{PROG}: stopped by {summary['stopped']} at step {summary['step']}, checkpoint "
+            f"{summary['checkpoint']}; the same command resumes it (resume=auto)",
+            file=sys.stderr,
+        )
+        raise SystemExit(STOPPED_STATUS)
     initial, final = summary.get("initial"), summary.get("final")
     if initial and final:
         for key in final:
@@ -65,10 +78,26 @@ def _train(cfg: DictConfig) -> None:
                 )
 
 
+@one_line_errors(PROG)
+def check_command_line(argv: list[str]) -> None:
+    """Refuse a bad command line in one line naming the override before Hydra's app runs
+    (Hydra would report it in several): ``pe.name`` renames always, and, without Hydra's own
+    flags and settings (``--cfg``, ``-m`` sweeps, ``hydra.*``), whatever composing the
+    overrides as every other command does refuses (an unknown key, group or option)."""
+    from mvdepth.config import check_overrides, command_line_overrides, compose
+
+    overrides = command_line_overrides(argv)
+    check_overrides(overrides)
+    if overrides == argv and not any(arg.startswith("hydra") for arg in argv):
+        compose(overrides)
+
+
 def main() -> None:
-    if any(arg in ("-h", "--help") for arg in sys.argv[1:]):
+    argv = sys.argv[1:]
+    if any(arg in ("-h", "--help") for arg in argv):
         print(usage())
         return
+    check_command_line(argv)
     _train()
 
 

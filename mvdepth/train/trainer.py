@@ -26,18 +26,22 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
-from mvdepth.config import data_entries, options_of
+from mvdepth.config import check_train_config, data_entries, options_of
 from mvdepth.data import DynamicBatchSampler, MixtureDataset, build_dataset, collate_views
-from mvdepth.errors import UserError
+from mvdepth.errors import ConfigError, UserError
 from mvdepth.geometry import validate_cameras
 from mvdepth.runs import (
+    OVERWRITE,
     CorruptCheckpointError,
     RunDir,
+    RunDirError,
     RunLock,
     check_resume,
+    check_run_dir,
     drop_metrics_after,
     list_checkpoints,
     load_trainable_weights,
+    move_aside,
     newest_intact_checkpoint,
     read_checkpoint,
     resolve_resume,
@@ -49,6 +53,7 @@ from mvdepth.runs import (
 from mvdepth.train.loss import DepthLoss
 from mvdepth.train.plots import plot_curves
 from mvdepth.train.schedule import lr_multiplier
+from mvdepth.train.stop import StopSignals
 from mvdepth.utils.io import append_jsonl, remove_orphans, save_safetensors_atomic
 from mvdepth.validation import build_val_sets, evaluate_dataset
 
@@ -115,33 +120,45 @@ class Trainer:
     def __init__(self, cfg: DictConfig):
         from accelerate import Accelerator
 
+        check_train_config(cfg)
         self.cfg = cfg
-        train_cfg = cfg.train
-        for key in ("steps", "accumulation", "log_every", "val_every", "save_every"):
-            if int(train_cfg[key]) < 1:
-                raise ValueError(f"train.{key} must be >= 1, got {train_cfg[key]}")
-        if float(train_cfg.lr) <= 0:
-            raise ValueError(f"train.lr must be positive, got {train_cfg.lr}")
-        precision = resolve_precision(train_cfg.precision, torch.cuda.is_available())
+        precision = resolve_precision(cfg.train.precision, torch.cuda.is_available())
         self.accelerator = Accelerator(mixed_precision=precision, cpu=not torch.cuda.is_available())
         self.device = self.accelerator.device
         self.main = self.accelerator.is_main_process
+        processes = self.accelerator.num_processes
+        if int(cfg.train.batches_per_epoch) < processes:  # a process without batches would wait
+            raise ConfigError(
+                f"train.batches_per_epoch must be >= the {processes} training processes, got "
+                f"{cfg.train.batches_per_epoch}"
+            )
+        self.lock = None
+        if self.main:
+            self._claim_run_dir(cfg)
+        self.accelerator.wait_for_everyone()  # the others start once the folder is settled
         self.run_dir = RunDir(cfg.run_dir)
         self.checkpoints = self.run_dir.checkpoints
-        # One writer per run: a second trainer on this run_dir refuses before reading anything.
-        self.lock = RunLock(self.run_dir.root).acquire() if self.main else None
-        if self.lock is not None and self.lock.stale:
-            logger.warning("%s: took over the lock of %s, which is no longer running",
-                           self.run_dir.root, self.lock.stale)  # fmt: skip
-        if self.main:  # no other writer is alive (the lock): temporary files are orphans
-            for folder in (self.run_dir.root, self.checkpoints):
-                for orphan in remove_orphans(folder):
-                    logger.warning("removed %s, left by a writer killed mid-save", orphan)
         try:
             self._setup(cfg)
         except BaseException:
             self.close()  # a refused resume or a bad config leaves the run free
             raise
+
+    def _claim_run_dir(self, cfg: DictConfig) -> None:
+        """Check ``run_dir`` (:func:`mvdepth.runs.check_run_dir`: nothing of a user's folder or
+        of a finished run is overwritten), move an old run aside for ``resume=overwrite``, and
+        take the run's lock: one writer per run, refused before anything is read."""
+        state = check_run_dir(cfg.run_dir, cfg.resume)
+        if cfg.resume == OVERWRITE and state == "run":
+            logger.warning("moved the run in %s aside to %s", cfg.run_dir, move_aside(cfg.run_dir))
+        self.lock = RunLock(cfg.run_dir).acquire()
+        if self.lock.stale:
+            logger.warning("%s: took over the lock of %s, which is no longer running",
+                           cfg.run_dir, self.lock.stale)  # fmt: skip
+        # No other writer is alive (the lock): temporary files are orphans of a killed save.
+        for folder in (Path(cfg.run_dir), RunDir(cfg.run_dir).checkpoints):
+            for orphan in remove_orphans(folder):
+                logger.warning("removed %s, left by a writer killed mid-save", orphan)
 
     def _setup(self, cfg: DictConfig) -> None:
         train_cfg = cfg.train
@@ -210,23 +227,29 @@ class Trainer:
 
     def _maybe_resume(self, resume) -> Path | None:
         self.consumed = 0
-        if resume == "auto":
+        if resume in ("auto", OVERWRITE):
             # The newest checkpoint that reads: a corrupt newer one is named and skipped.
             found = newest_intact_checkpoint(self.checkpoints)
             if found is None and list_checkpoints(self.checkpoints):
                 raise CorruptCheckpointError(
-                    f"{self.checkpoints}: no checkpoint is readable; resume=null starts afresh "
-                    "(and replaces them)"
+                    f"{self.checkpoints}: no checkpoint is readable; resume={OVERWRITE} moves "
+                    "the run aside and starts afresh"
                 )
             if found is None:
-                return None
+                return self._start_afresh()
             path, state = found
         else:
             path = resolve_resume(resume, self.checkpoints)
             if path is None:
-                return None
+                return self._start_afresh()
             state = read_checkpoint(path)
         check_resume(state["config"], self.cfg, path)
+        if int(self.cfg.train.steps) < int(state["step"]):
+            raise RunDirError(
+                f"train.steps={self.cfg.train.steps} is below step {state['step']} of {path}: "
+                f"a run is not shortened; train.steps>={state['step']} continues it, "
+                f"resume={OVERWRITE} starts afresh"
+            )
         load_trainable_weights(self.unwrapped, state["model"], path)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -244,6 +267,19 @@ class Trainer:
                 path, self.step, dropped,
             )  # fmt: skip
         return path
+
+    def _start_afresh(self) -> None:
+        """Step 0 in a run directory without a checkpoint to resume: refused for a finished run
+        (its final weights would be replaced); the rows of an attempt killed before its first
+        checkpoint are dropped, since this start logs those steps again."""
+        if self.run_dir.complete:
+            raise RunDirError(
+                f"run_dir {self.run_dir.root} holds a finished run without a checkpoint to "
+                f"resume from; resume={OVERWRITE} moves it aside and starts afresh"
+            )
+        if self.main:
+            drop_metrics_after(self.run_dir.metrics, -1)
+        return None
 
     def save(self) -> Path | None:
         """Checkpoint (main process; all processes wait for it)."""
@@ -398,10 +434,13 @@ class Trainer:
     # --- the run ------------------------------------------------------------------------------
 
     def run(self) -> dict:
-        """Train to ``train.steps``, save the final weights; returns the summary. The run
-        directory's lock is released at the end, whatever happens."""
+        """Train to ``train.steps``, save the final weights; returns the summary. On SIGTERM or
+        SIGINT (:class:`mvdepth.train.stop.StopSignals`) it finishes the step, checkpoints and
+        returns early: the summary's ``stopped`` names the signal, ``checkpoint`` the file. The
+        run directory's lock is released at the end, whatever happens."""
         try:
-            return self._run()
+            with StopSignals() as signals:
+                return self._run(signals)
         finally:
             self.close()
 
@@ -410,7 +449,14 @@ class Trainer:
         if self.lock is not None:
             self.lock.release()
 
-    def _run(self) -> dict:
+    def _stop_requested(self, signals: StopSignals) -> bool:
+        """Whether any process received a stop signal: all stop at the same step."""
+        received = torch.tensor(float(signals.received is not None), device=self.device)
+        if self.accelerator.num_processes > 1:
+            received = self.accelerator.reduce(received, reduction="sum")
+        return float(received) > 0
+
+    def _run(self, signals: StopSignals) -> dict:
         cfg = self.cfg.train
         total = int(cfg.steps)
         batches = self.batches()
@@ -466,8 +512,19 @@ class Trainer:
                     bar.write(
                         f"step {self.step}: " + ", ".join(f"{k} {v:.4f}" for k, v in values.items())
                     )
-            if self.step % int(cfg.save_every) == 0 or self.step == total:
-                self.save()
+            saved = self.step % int(cfg.save_every) == 0 or self.step == total
+            if saved:
+                path = self.save()
+            if self._stop_requested(signals):
+                if not saved:
+                    path = self.save()
+                bar.close()
+                received = signals.received.name if signals.received else "a stop signal"
+                logger.warning("%s at step %d: checkpoint %s", received, self.step, path)
+                summary.update(step=self.step, stopped=received, checkpoint=str(path))
+                if self.writer is not None:
+                    self.writer.close()
+                return summary
         bar.close()
         if self.main:
             save_safetensors_atomic(

@@ -32,7 +32,15 @@ def is_user_error(error: BaseException) -> bool:
     (missing, unreadable, read-only, full)."""
     if isinstance(error, UserError):
         return True
-    return isinstance(error, OSError) and error.errno in _FILE_ERRNOS
+    # Raised with a message of their own (no errno): a missing or misplaced file.
+    named = (
+        FileNotFoundError,
+        FileExistsError,
+        PermissionError,
+        IsADirectoryError,
+        NotADirectoryError,
+    )
+    return isinstance(error, named) or (isinstance(error, OSError) and error.errno in _FILE_ERRNOS)
 
 
 def one_line(error: BaseException) -> str:

@@ -36,7 +36,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     without an error, removed otherwise (so a crash mid-write never leaves a partial file).
 
     A write that fails because the disk filled up (``ENOSPC``, or a writer's own error such as
-    torch's "unexpected pos" while the device has no space left) is re-raised as an ``OSError``
+    torch's "unexpected pos" or safetensors' ``SafetensorError`` while the device has no space
+    left) is re-raised as an ``OSError``
     that says so: the file, the bytes written before it filled and the space left."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -46,7 +47,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         yield tmp
         publish(tmp, path)
-    except (OSError, RuntimeError) as error:
+    except Exception as error:  # torch's RuntimeError, safetensors' SafetensorError, OSError
         written = tmp.stat().st_size if tmp.exists() else 0
         free = shutil.disk_usage(path.parent).free
         if getattr(error, "errno", None) == errno.ENOSPC or free < (1 << 20):

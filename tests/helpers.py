@@ -1,0 +1,35 @@
+"""Helpers shared by the test modules: the tiny training config every trainer test uses."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+TINY_TRAIN = (
+    "experiment=demo", "train.log_every=1", "train.tensorboard=false", "data.image_width=56",
+    "data.max_images=4", "data.views=[2,2]", "data.val.0.items=2",
+    "data.val.0.image_size=[28,56]", "model.backbone.embed_dim=32",
+    "model.aggregator.embed_dim=32",
+)  # fmt: skip
+"""Overrides of the demo experiment that train a step in well under a second on one core."""
+
+
+def tiny_config(run_dir: str | Path, *overrides: str) -> DictConfig:
+    """The composed tiny training config in ``run_dir``, with ``overrides`` on top."""
+    from mvdepth.config import compose
+
+    return compose([*TINY_TRAIN, f"run_dir={run_dir}", *overrides])
+
+
+def train_command(run_dir: str | Path, *overrides: str) -> list[str]:
+    """``mvdepth-train`` of :func:`tiny_config` as a subprocess command line."""
+    return [
+        sys.executable,
+        "-m",
+        "mvdepth.train.cli",
+        *TINY_TRAIN,
+        f"run_dir={run_dir}",
+        *overrides,
+    ]
