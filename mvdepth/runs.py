@@ -11,7 +11,8 @@ A run directory (``run_dir``, written by :mod:`mvdepth.train.trainer`) holds
 - ``metrics.jsonl``: one JSON object per log or validation event, each step once;
 - ``machines.jsonl``: the machine of each start (``step`` it started from and
   :func:`mvdepth.utils.machine.machine_info`): a run resumed elsewhere has one row per machine;
-- ``curves.png``, ``tensorboard/``, ``eval/`` (the tables of ``mvdepth-eval``).
+- ``curves.png``, ``tensorboard/``, ``eval/`` (the tables of ``mvdepth-eval``);
+- ``train.log``: the console output of a run launched by ``mvdepth-study``.
 
 Resuming (``resume=auto``) continues the newest checkpoint only when the requested config
 trains the same thing: :func:`check_resume` refuses every other difference, naming the keys.
@@ -100,6 +101,12 @@ class RunDir:
         return self.root / "eval"
 
     @property
+    def log(self) -> Path:
+        """The console output of a run that ``mvdepth-study`` launched (written before the
+        trainer starts, so a folder holding only it and ``.lock`` counts as empty)."""
+        return self.root / "train.log"
+
+    @property
     def complete(self) -> bool:
         """The run finished: its final weights exist."""
         return self.model.is_file()
@@ -144,15 +151,16 @@ class RunDirError(UserError, ValueError):
 
 
 def run_dir_state(root: str | Path) -> str:
-    """``"new"`` (absent, or empty but for a lock file) or ``"run"`` (a ``config.yaml`` beside a
-    run's files); raises :class:`RunDirError` for a file, and for a folder that holds anything
-    else, naming what is there, so a mistyped ``run_dir`` never writes into a user's folder."""
+    """``"new"`` (absent, or empty but for a lock file and :attr:`RunDir.log`) or ``"run"`` (a
+    ``config.yaml`` beside a run's files); raises :class:`RunDirError` for a file, and for a
+    folder that holds anything else, naming what is there, so a mistyped ``run_dir`` never
+    writes into a user's folder."""
     root = Path(root)
     if not root.exists():
         return "new"
     if not root.is_dir():
         raise RunDirError(f"run_dir {root} is a file, not a folder")
-    entries = sorted(p.name for p in root.iterdir() if p.name != ".lock")
+    entries = sorted(p.name for p in root.iterdir() if p.name not in (".lock", "train.log"))
     if not entries:
         return "new"
     if "config.yaml" in entries and any(name in entries for name in _RUN_MARKERS):
