@@ -260,6 +260,18 @@ def test_stop_signals_set_a_flag_then_act_as_usual():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+def test_data_workers_leave_the_stop_to_the_main_process():
+    from mvdepth.train.stop import SIGNALS, ignore_stop_signals
+
+    previous = {number: signal.getsignal(number) for number in SIGNALS}
+    try:
+        ignore_stop_signals(0)
+        assert all(signal.getsignal(number) is signal.SIG_IGN for number in SIGNALS)
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+
+
 @pytest.mark.slow
 def test_sigterm_checkpoints_and_the_restart_logs_each_step_once(tmp_path):
     """A real SIGTERM mid-run: the step finishes, a checkpoint is written, exit status 75 with

@@ -42,3 +42,11 @@ class StopSignals:
         for number, handler in self._previous.items():
             signal.signal(number, handler)
         self._previous.clear()
+
+
+def ignore_stop_signals(_worker_id: int = 0) -> None:
+    """A data-loader worker's ``worker_init_fn``: SLURM and Ctrl-C signal every process, and a
+    worker killed mid-batch would fail the main process's graceful stop; the main process ends
+    its workers itself when it stops."""
+    for number in SIGNALS:
+        signal.signal(number, signal.SIG_IGN)

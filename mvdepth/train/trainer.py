@@ -53,7 +53,7 @@ from mvdepth.runs import (
 from mvdepth.train.loss import DepthLoss
 from mvdepth.train.plots import plot_curves
 from mvdepth.train.schedule import lr_multiplier
-from mvdepth.train.stop import StopSignals
+from mvdepth.train.stop import StopSignals, ignore_stop_signals
 from mvdepth.utils.io import append_jsonl, remove_orphans, save_safetensors_atomic
 from mvdepth.validation import build_val_sets, evaluate_dataset
 
@@ -304,6 +304,7 @@ class Trainer:
                 self.mixture, batch_sampler=self.sampler, collate_fn=collate_views,
                 num_workers=workers, pin_memory=self.device.type == "cuda",
                 prefetch_factor=2 if workers else None,
+                worker_init_fn=ignore_stop_signals if workers else None,
             )  # fmt: skip
             for batch in loader:
                 self.consumed += 1
