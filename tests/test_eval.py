@@ -149,11 +149,17 @@ def test_eval_reproduces_validation_and_resumes(trained_run, tmp_path, monkeypat
     assert blind[0]["l1"] != weights[0]["l1"]  # computed afresh (a little off: 4 steps' blocks)
 
 
-def test_eval_errors(tmp_path):
-    with pytest.raises(SystemExit, match="neither"):
-        eval_cli.main([str(tmp_path / "missing")])
-    with pytest.raises(SystemExit, match="no checkpoints"):
-        eval_cli.main([str(tmp_path)])
+def test_eval_errors(tmp_path, capsys):
+    """A path that is no model is one line naming it, exit status 2 (the user errors' status)."""
+    missing = tmp_path / "missing"
+    for path, line in (
+        (missing, f"{missing} is neither a checkpoint nor a run directory"),
+        (tmp_path, f"{tmp_path} has no checkpoints/ and no model.safetensors"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            eval_cli.main([str(path)])
+        assert exit_info.value.code == 2
+        assert capsys.readouterr().err == f"mvdepth-eval: {line}\n"
 
 
 def test_items_caps_every_validation_set():

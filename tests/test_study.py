@@ -340,7 +340,7 @@ def test_study_small_is_the_camera_informative_proxy(tmp_path):
 
     from mvdepth.config import CONFIG_DIR
     from mvdepth.geometry.camera import PATCH_SIZE
-    from mvdepth.runs import list_checkpoints
+    from mvdepth.runs import list_checkpoints, read_checkpoint
     from mvdepth.train.trainer import Trainer
 
     def config(*overrides):
@@ -365,7 +365,7 @@ def test_study_small_is_the_camera_informative_proxy(tmp_path):
     summary = trainer.run()
     assert summary["step"] == 2 and math.isfinite(summary["final"]["val/synthetic/l1"])
     (checkpoint,) = list_checkpoints(tmp_path / "checkpoints")
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    state = read_checkpoint(checkpoint)
     assert not any(".vit." in key for key in state["model"])  # the frozen backbone is not stored
     # Resuming continues from the trained weights.
     resumed = Trainer(config("train.steps=3", "train.val_every=3", "train.save_every=3"))
@@ -415,3 +415,70 @@ def test_ablation_grids_compare_with_their_runs_of_rope_and_prope(preset, roles)
         if role is not None:
             same = dataclasses.replace(specs[reference], name=role)
             assert same == resolve_encoding(role), (reference, role)
+
+
+# --- the failure behaviour: a results file that is not a record, --no-train with nothing ----
+
+
+def study_fails_in_one_line(capsys, argv: list[str]) -> str:
+    """``mvdepth-study argv``: exit status 2 and one line ``mvdepth-study: ...`` on stderr."""
+    from mvdepth.eval import study_cli
+
+    with pytest.raises(SystemExit) as exit_info:
+        study_cli.main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert err.startswith("mvdepth-study: ")
+    return err.strip()
+
+
+def test_a_results_file_that_is_not_a_record_is_an_error_naming_the_line(tmp_path, capsys):
+    study = ["small_cpu", "--no-train", "--out", str(tmp_path / "study")]
+    garbage = tmp_path / "garbage.jsonl"
+    garbage.write_text("this is not a results file\n")
+    line = study_fails_in_one_line(capsys, [*study, "--results", str(garbage)])
+    assert line.startswith(f"mvdepth-study: {garbage}, line 1: not JSON")
+    # JSON, but not rows of this tool: the line and what it lacks.
+    row = fake_result("rope", 0, [1.0, 0.9, 0.8]).to_json()
+    garbage.write_text(json.dumps(row) + "\n" + json.dumps({"run": "x", "l1": 1.0}) + "\n")
+    line = study_fails_in_one_line(capsys, [*study, "--results", str(garbage)])
+    assert f"{garbage}, line 2: not a row of mvdepth-study (no ['pe'," in line
+    garbage.write_text(json.dumps([row]) + "\n")
+    assert "line 1: not a row of mvdepth-study" in study_fails_in_one_line(
+        capsys, [*study, "--results", str(garbage)]
+    )
+    garbage.write_text(json.dumps({**row, "scores": "high"}) + "\n")
+    assert "line 1: not a row of mvdepth-study (ValueError" in study_fails_in_one_line(
+        capsys, [*study, "--results", str(garbage)]
+    )
+    garbage.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff")
+    assert "not UTF-8 text" in study_fails_in_one_line(capsys, [*study, "--results", str(garbage)])
+    with pytest.raises(study_module.StudyRecordError, match="garbage.jsonl: not a results"):
+        run_study(Study.load("small_cpu"), tmp_path / "study", results=garbage, train=False)
+
+
+def test_no_train_with_nothing_recorded_is_an_error_naming_the_file(tmp_path, capsys):
+    study = ["small_cpu", "--no-train", "--out", str(tmp_path / "study")]
+    other = tmp_path / "other.jsonl"  # a record of another study: valid, none of its rows ours
+    row = fake_result("rope", 0, [1.0, 0.9, 0.8]).to_json()
+    other.write_text(json.dumps({**row, "run": "trajectory-pan/rope-seed0"}) + "\n")
+    for results in (other, tmp_path / "absent.jsonl"):
+        line = study_fails_in_one_line(capsys, [*study, "--results", str(results)])
+        assert line.startswith(f"mvdepth-study: {results}: no row of study 'small_cpu'")
+        assert "nothing to tabulate" in line
+    assert not (tmp_path / "study" / "table.md").exists()
+
+
+def test_study_user_errors_end_in_one_line(tmp_path, capsys):
+    assert "study preset 'nope' not found" in study_fails_in_one_line(capsys, ["nope"])
+    assert "train.stepz" in study_fails_in_one_line(capsys, ["small_cpu", "train.stepz=5"])
+    from mvdepth.eval import study_cli
+
+    with pytest.raises(SystemExit) as exit_info:  # argparse's own: usage, then the error
+        study_cli.main(["small_cpu", "--jobs", "0"])
+    assert exit_info.value.code == 2
+    assert "argument --jobs: must be an integer >= 1, got 0" in capsys.readouterr().err
+    preset = tmp_path / "typo.yaml"
+    preset.write_text("experiment: study_small\npes: [rope]\nseeds: [0]\nseed: [1]\n")
+    assert "unknown study keys ['seed']" in study_fails_in_one_line(capsys, [str(preset)])

@@ -3,42 +3,103 @@
 mvdepth-eval runs/demo/dppe_dual-seed0                      # every checkpoint of a run
 mvdepth-eval runs/demo/dppe_dual-seed0/model.safetensors    # one model
 mvdepth-eval RUN --alignment median --max-depth 10 data.val.0.items=8
+
+Writes ``results.jsonl`` (one row per file, set and units; re-running resumes and replaces a
+row, never repeats it) and ``results.md|csv|json`` into ``--out`` (default ``<run>/eval``); one
+evaluation at a time per ``--out``. A user error (a missing path, ``--items 0``, a bad override,
+weights of another model size, every file unreadable, no sample evaluated, a full disk) ends
+with one line ``mvdepth-eval: <message>`` and exit status 2; an unreadable checkpoint among
+others is skipped with a warning.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
-from mvdepth.eval.evaluate import evaluate_checkpoints, markdown_tables
+from mvdepth.eval.evaluate import EvalInputError, evaluate_checkpoints, markdown_tables
 from mvdepth.metrics import ALIGNMENTS
 from mvdepth.runs import RunDir
+from mvdepth.utils.cli import one_line_errors
 from mvdepth.validation import UNITS
+
+PROG = "mvdepth-eval"
+
+
+def positive_int(text: str) -> int:
+    """An ``argparse`` type: an integer >= 1 (``--items 0`` would evaluate nothing)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """An ``argparse`` type: a finite number > 0 (a cap of 0, < 0 or NaN drops every pixel)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
 
 
 def checkpoints_of(path: Path) -> list[Path]:
-    """A file as given; a run directory's checkpoints (oldest first) and its final model."""
+    """A file as given; a run directory's checkpoints (oldest first) and its final model.
+
+    Raises :class:`~mvdepth.eval.evaluate.EvalInputError` naming ``path`` when it is neither,
+    or a folder without either."""
     if path.is_file():
         return [path]
     if not path.is_dir():
-        raise SystemExit(f"mvdepth-eval: {path} is neither a checkpoint nor a run directory")
+        raise EvalInputError(f"{path} is neither a checkpoint nor a run directory")
     found = RunDir(path).model_files()
     if not found:
-        raise SystemExit(f"mvdepth-eval: {path} has no checkpoints/ and no model.safetensors")
+        raise EvalInputError(f"{path} has no checkpoints/ and no model.safetensors")
     return found
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="mvdepth-eval", description=__doc__.split("\n")[0])
+def _check_device(parser: argparse.ArgumentParser, device: str | None) -> None:
+    import torch
+
+    if device is None:
+        return
+    try:
+        kind = torch.device(device).type
+    except RuntimeError as error:
+        parser.error(f"argument --device: {error}")
+    if kind == "cuda" and not torch.cuda.is_available():
+        parser.error(f"argument --device: {device}, but torch sees no CUDA device here")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("path", type=Path, help="a checkpoint, model.safetensors or run directory")
     parser.add_argument("overrides", nargs="*", help="config changes, e.g. data.val.0.items=8")
     parser.add_argument("--out", type=Path, help="output folder (default: <run dir>/eval)")
     parser.add_argument("--alignment", choices=ALIGNMENTS, default="none")
-    parser.add_argument("--max-depth", type=float, help="ignore targets beyond (table units)")
-    parser.add_argument("--items", type=int, help="at most this many samples per set")
+    parser.add_argument(
+        "--max-depth", type=positive_float, help="ignore targets beyond (table units; > 0)"
+    )
+    parser.add_argument("--items", type=positive_int, help="at most this many samples per set")
     parser.add_argument("--units", nargs="+", choices=UNITS, default=list(UNITS))
     parser.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda if available)")
+    return parser
+
+
+@one_line_errors(PROG)
+def main(argv: list[str] | None = None) -> None:
+    """Evaluate, print the tables and where they are; a user error ends in one line, exit 2."""
+    parser = build_parser()
     args = parser.parse_intermixed_args(argv)
+    _check_device(parser, args.device)
     checkpoints = checkpoints_of(args.path)
     out = args.out or RunDir.of(args.path).eval
     rows = evaluate_checkpoints(

@@ -5,6 +5,22 @@ scenes and frames from the split files), so results are deterministic. Results g
 ``<out>/results.jsonl`` one row per (checkpoint, dataset, units) as they are computed: a long
 list of checkpoints resumes where it stopped, and rows computed with other settings are kept
 apart. ``results.md``, ``results.csv`` and ``results.json`` are rewritten from all rows.
+
+Guarantees (the failure behaviour):
+
+- A row is identified by the evaluated file (its resolved path and
+  :func:`mvdepth.runs.file_fingerprint`), the dataset, the units and the settings (alignment,
+  depth cap, items, config overrides): a re-evaluation replaces its own rows, never adds a
+  second copy, and ``results.jsonl`` is rewritten without duplicates. One evaluation at a time
+  writes an ``out`` folder (an OS lock on ``<out>/.lock``); a second refuses at once, naming the
+  holder.
+- A ``model.safetensors`` row is shown as its run's last checkpoint ("= final weights") only
+  when the file holds, tensor for tensor, that checkpoint's trained weights (compared when the
+  file is evaluated, recorded in its rows as ``final_check``).
+- An unreadable checkpoint among several is skipped with a warning; an evaluation in which every
+  file failed, a file of another model than its config builds, bad settings or overrides, and
+  an evaluation in which no sample was evaluated raise a :class:`~mvdepth.errors.UserError`
+  naming the file, the setting or the sets (no NaN table is written).
 """
 
 from __future__ import annotations
@@ -14,16 +30,32 @@ import io
 import json
 import math
 import warnings
-from contextlib import nullcontext
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
 
-from mvdepth.metrics import METRICS, Alignment
+from mvdepth.errors import UserError
+from mvdepth.metrics import ALIGNMENTS, METRICS, Alignment
 from mvdepth.utils.io import append_jsonl, read_jsonl, write_text_atomic
 from mvdepth.utils.markdown import markdown_table
 from mvdepth.validation import UNITS, build_val_sets, evaluate_dataset
+
+
+class EvalInputError(UserError, ValueError):
+    """What an evaluation was given cannot be evaluated: a missing path, a bad setting, files
+    that all failed to load; the message names the argument or the file."""
+
+
+class NothingEvaluatedError(EvalInputError):
+    """No sample of any validation set was evaluated (all empty or unreadable)."""
+
+
+class EvalLockedError(UserError, RuntimeError):
+    """Another live evaluation writes the same ``out`` folder."""
+
 
 # --- mvdepth-eval: checkpoints -> tables -------------------------------------------------------
 
@@ -37,6 +69,36 @@ def _settings(
     return settings
 
 
+def check_settings(
+    *,
+    alignment: str = "none",
+    max_depth: float | None = None,
+    items: int | None = None,
+    units: Sequence[str] = UNITS,
+) -> None:
+    """Raise :class:`EvalInputError` naming the setting unless ``items`` is ``None`` or an
+    integer >= 1, ``max_depth`` ``None`` or a finite number > 0, ``units`` a non-empty subset of
+    :data:`~mvdepth.validation.UNITS` and ``alignment`` one of the alignments (each of the
+    others would evaluate nothing, or everything as NaN)."""
+    if items is not None and (isinstance(items, bool) or not isinstance(items, int) or items < 1):
+        raise EvalInputError(
+            f"items must be an integer >= 1 (or None for every sample), got {items!r}"
+        )
+    if max_depth is not None and (
+        isinstance(max_depth, bool)
+        or not isinstance(max_depth, (int, float))
+        or not math.isfinite(max_depth)
+        or max_depth <= 0
+    ):
+        raise EvalInputError(
+            f"max_depth must be a finite number > 0 (or None for no cap), got {max_depth!r}"
+        )
+    if not units or any(u not in UNITS for u in units):
+        raise EvalInputError(f"units must be a non-empty selection of {UNITS}, got {tuple(units)}")
+    if alignment not in ALIGNMENTS:
+        raise EvalInputError(f"alignment must be one of {ALIGNMENTS}, got {alignment!r}")
+
+
 def evaluate_checkpoints(
     checkpoints: list[Path],
     out: str | Path,
@@ -48,52 +110,113 @@ def evaluate_checkpoints(
     units: tuple[str, ...] = UNITS,
     device: str | None = None,
 ) -> list[dict]:
-    """Evaluate each checkpoint on its run's validation sets; returns all result rows.
+    """Evaluate each checkpoint on its run's validation sets; returns the result rows of these
+    files with these settings (one per file, dataset and units).
 
-    Rows already in ``out/results.jsonl`` for the same checkpoint file content
+    Rows already in ``out/results.jsonl`` for the same file content
     (:func:`mvdepth.runs.file_fingerprint`) and settings (alignment, depth cap, items, config
-    overrides) are not recomputed (resume); anything else is. The tables are rewritten at the
-    end from the rows of the files as they are now.
-    """
-    from mvdepth.runs import (
-        CorruptCheckpointError,
-        file_fingerprint,
-        load_model,
-        training_mean_depth,
-    )
+    overrides) are not recomputed (resume), except rows of no evaluated sample; anything else
+    is. The tables are rewritten at the end from the rows of the files as they are now.
 
+    Raises (all :class:`~mvdepth.errors.UserError`): :class:`EvalInputError` for bad settings,
+    a missing file or when every file failed to load (an unreadable one among others is skipped
+    with a warning); ``ModelMismatchError`` for a file of another model;
+    :class:`NothingEvaluatedError` when no sample was evaluated; :class:`EvalLockedError` while
+    another evaluation writes ``out``; ``ConfigError`` for bad overrides.
+    """
+    check_settings(alignment=alignment, max_depth=max_depth, items=items, units=units)
+    files = list(dict.fromkeys(Path(c).resolve() for c in checkpoints))  # one row set per file
+    if not files:
+        raise EvalInputError("no checkpoint or weights file to evaluate")
+    for path in files:
+        if not path.is_file():
+            raise EvalInputError(f"{path}: no such checkpoint or weights file")
     out = Path(out)
+    with _locked(out):
+        return _evaluate(
+            files, out, overrides=tuple(overrides), alignment=alignment, max_depth=max_depth,
+            items=items, units=tuple(units), device=device,
+        )  # fmt: skip
+
+
+@contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    """Hold ``<out>/.lock`` for the block: two evaluators appending to one ``results.jsonl``
+    would each write every row (the table would show it twice)."""
+    from mvdepth.runs import RunLock, RunLockedError
+
     out.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(out)
+    try:
+        lock.acquire()
+    except RunLockedError:
+        holder = lock.path.read_text().strip() or "an unknown process"
+        raise EvalLockedError(
+            f"{out} is being written by another evaluation ({holder}, lock {lock.path}); wait "
+            "for it to finish or use another --out"
+        ) from None
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def _evaluate(
+    files: list[Path],
+    out: Path,
+    *,
+    overrides: tuple[str, ...],
+    alignment: Alignment,
+    max_depth: float | None,
+    items: int | None,
+    units: tuple[str, ...],
+    device: str | None,
+) -> list[dict]:
+    """:func:`evaluate_checkpoints` on resolved, existing ``files`` while holding ``out``."""
+    from mvdepth.runs import CorruptCheckpointError, file_fingerprint
+
     results = out / "results.jsonl"
     settings = _settings(alignment, max_depth, items, overrides)
-    fingerprints = {str(c): file_fingerprint(c) for c in checkpoints}
-    # A row counts only for the same settings and the same file content: replaced weights and
-    # changed overrides are evaluated afresh.
-    previous = [
-        r
-        for r in read_jsonl(results)
-        if r.get("settings") == settings
-        and r.get("fingerprint") == fingerprints.get(r.get("checkpoint"))
-    ]
-    complete = {r["checkpoint"] for r in previous if r.get("complete")}
-    done = {(r["checkpoint"], r["dataset"], r["units"]) for r in previous if "dataset" in r}
+    fingerprints = {str(f): file_fingerprint(f) for f in files}
+    stored = _read_rows(results)
+
+    def current(row: dict) -> bool:
+        """A row of one of ``files`` as it is now, with these settings."""
+        fingerprint = fingerprints.get(row.get("checkpoint"))
+        return row.get("settings") == settings and row.get("fingerprint") == fingerprint
+
+    previous = [r for r in stored.values() if current(r)]
+    # Rows of no evaluated sample (data unreadable, or none asked for) are never served again:
+    # the data may be readable now.
+    unevaluated = {r["checkpoint"] for r in previous if "dataset" in r and not r.get("samples")}
+    complete = {r["checkpoint"] for r in previous if r.get("complete")} - unevaluated
+    done = {
+        (r["checkpoint"], r["dataset"], r["units"])
+        for r in previous
+        if "dataset" in r and r.get("samples")
+    }
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     autocast = nullcontext
     if device.type == "cuda":
         autocast = lambda: torch.autocast("cuda", dtype=torch.bfloat16)  # noqa: E731
-    todo = [c for c in checkpoints if str(c) not in complete]
-    for checkpoint in tqdm(todo, desc="checkpoints", unit="ckpt", disable=len(todo) < 2):
-        key = str(checkpoint)
+    todo = [f for f in files if str(f) not in complete]
+    failed: dict[str, str] = {}
+    for path in tqdm(todo, desc="checkpoints", unit="ckpt", disable=len(todo) < 2):
+        key = str(path)
         try:
-            model, cfg, step = load_model(checkpoint, overrides)
+            model, cfg, step = _load(path, overrides)
         except CorruptCheckpointError as error:  # named, skipped, tried again next time
-            warnings.warn(f"{error}: not evaluated", stacklevel=2)
+            warnings.warn(f"{error}: not evaluated", stacklevel=3)
+            failed[key] = " ".join(str(error).split())
             continue
+        # Compared before its rows are written: a merged table row is then always backed by
+        # the comparison recorded in the rows.
+        final_check = final_weights_check(path) if path.suffix == ".safetensors" else None
         model = model.to(device)
         val_sets = build_val_sets(cfg, items)
         if not val_sets:
-            raise ValueError(f"{checkpoint}: its config has no data.val sets to evaluate")
-        mean_depth = training_mean_depth(checkpoint)  # one read per checkpoint, not per set
+            raise EvalInputError(f"{path}: its config has no data.val sets to evaluate")
+        mean_depth = _mean_depth(path)  # one read per checkpoint, not per set
         for name, (dataset, count) in val_sets.items():
             missing = tuple(u for u in units if (key, name, u) not in done)
             if not missing:
@@ -116,22 +239,164 @@ def evaluate_checkpoints(
                     **means[unit].means(),
                     "settings": settings,
                     "fingerprint": fingerprints[key],
+                    **({"final_check": final_check} if final_check is not None else {}),
                 }  # fmt: skip
                 for unit in missing
             ]
-            append_jsonl(results, rows)
-        append_jsonl(results, [{
-            "checkpoint": key, "complete": True, "settings": settings,
-            "fingerprint": fingerprints[key],
-        }])  # fmt: skip
-    rows = [
-        r
-        for r in read_jsonl(results)
-        if r.get("settings") == settings and "dataset" in r and r["units"] in units
-        and r.get("fingerprint") == fingerprints.get(r["checkpoint"])
-    ]  # fmt: skip
+            _append(results, rows, stored)
+        marker = {"checkpoint": key, "complete": True, "settings": settings,
+                  "fingerprint": fingerprints[key]}  # fmt: skip
+        _append(results, [marker], stored)
+    if len(failed) == len(files):
+        raise EvalInputError(
+            f"no file could be evaluated ({len(files)} tried): " + "; ".join(failed.values())
+        )
+    _compact(results, stored)
+    rows = [r for r in stored.values() if current(r) and "dataset" in r and r["units"] in units]
+    if not any(r.get("samples") for r in rows):
+        raise NothingEvaluatedError(_nothing_evaluated(rows))
     write_tables(rows, out)
     return rows
+
+
+def _nothing_evaluated(rows: list[dict]) -> str:
+    """The message of :class:`NothingEvaluatedError`: each set with its ``0 of N``."""
+    sets = {}
+    for row in rows:
+        sets.setdefault(row["dataset"], _samples(row))
+    listed = ", ".join(f"{name}: {samples} samples" for name, samples in sorted(sets.items()))
+    return (
+        "no sample was evaluated: every validation set is empty or unreadable "
+        f"({listed or 'no set'}); check the sets' data (data.val.<i>.root), their items "
+        "(data.val.<i>.items, --items) and --max-depth"
+    )
+
+
+def _load(path: Path, overrides: tuple[str, ...]):
+    """:func:`mvdepth.runs.load_model`: an unreadable file stays a ``CorruptCheckpointError``
+    (skippable), a file of another model is a ``ModelMismatchError`` (the evaluation fails), a
+    missing ``config.yaml`` an :class:`EvalInputError`."""
+    from mvdepth import runs
+
+    try:
+        return runs.load_model(path, overrides)
+    except FileNotFoundError as error:
+        if error.errno is not None:  # a file the OS did not find: its own message names it
+            raise
+        # The loader's own message, e.g. the run's config.yaml is not beside the weights.
+        raise EvalInputError(" ".join(str(error).split())) from error
+
+
+def _mean_depth(path: Path) -> float | None:
+    """:func:`mvdepth.runs.training_mean_depth`, ``None`` (no baseline row) when the checkpoint
+    it reads is unreadable: the model itself was loaded, so it is still evaluated."""
+    from mvdepth.runs import training_mean_depth
+
+    try:
+        return training_mean_depth(path)
+    except (UserError, OSError, RuntimeError, EOFError) as error:
+        warnings.warn(f"{path}: no training mean depth ({error}); no baseline row", stacklevel=3)
+        return None
+
+
+def final_weights_check(weights: str | Path) -> dict | None:
+    """Whether a run's ``model.safetensors`` holds the trained weights of the run's newest
+    checkpoint, by content: every tensor of the checkpoint's ``model`` (the trainable weights)
+    must equal the safetensors' tensor of that name in dtype, shape and values, and the
+    checkpoint's stored step must be the step of its name. Only those tensors are read from the
+    safetensors; the first difference ends the comparison.
+
+    Returns ``None`` for a file outside a run folder or a run without checkpoints, else what
+    was compared: ``checkpoint`` (resolved path), its ``fingerprint`` and ``step``, the number
+    of ``tensors`` compared, ``equal`` and, when not, what ``differs``."""
+    from safetensors import safe_open
+
+    from mvdepth.runs import RunDir, checkpoint_step, file_fingerprint, read_checkpoint
+
+    weights = Path(weights).resolve()
+    run = RunDir.of(weights)
+    saved = run.list_checkpoints()
+    if weights != run.model.resolve() or not saved:
+        return None
+    newest = saved[-1]
+    record = {
+        "checkpoint": str(newest.resolve()), "fingerprint": file_fingerprint(newest),
+        "step": checkpoint_step(newest), "tensors": 0, "equal": False, "differs": None,
+    }  # fmt: skip
+    try:
+        state = read_checkpoint(newest)
+    except UserError as error:  # unreadable or refused: nothing shows it equal
+        record["differs"] = f"the checkpoint is unreadable ({' '.join(str(error).split())})"
+        return record
+    if int(state["step"]) != record["step"]:
+        record["differs"] = f"the checkpoint holds step {state['step']}"
+        return record
+    with safe_open(str(weights), framework="pt") as f:
+        names = set(f.keys())
+        for name, tensor in state["model"].items():
+            record["tensors"] += 1
+            if name not in names:
+                record["differs"] = f"{name} (not in the safetensors)"
+                break
+            other = f.get_tensor(name)
+            if other.dtype != tensor.dtype or other.shape != tensor.shape:
+                record["differs"] = f"{name} (dtype or shape)"
+                break
+            if not torch.equal(other, tensor):
+                record["differs"] = f"{name} (values)"
+                break
+    record["equal"] = record["differs"] is None
+    return record
+
+
+# --- results.jsonl: one row per identity -------------------------------------------------------
+
+
+def _identity(row: dict) -> str:
+    """What a row is of: the file (path and fingerprint), the settings, and the dataset and
+    units (or the "complete" marker); rows of other tools are their own identity."""
+    if "checkpoint" not in row:
+        return json.dumps(row, sort_keys=True)
+    what = [row.get("dataset"), row.get("units")] if "dataset" in row else ["complete"]
+    return json.dumps(
+        [row["checkpoint"], row.get("fingerprint"), row.get("settings"), *what], sort_keys=True
+    )
+
+
+def _read_rows(path: Path) -> dict[str, dict]:
+    """The rows of ``path`` by :func:`_identity`, in file order, the last of each identity
+    kept (a re-evaluation replaces its rows); paths resolved (relative ones of older rows
+    against the working directory), lines that are not JSON objects dropped."""
+    rows: dict[str, dict] = {}
+    for row in read_jsonl(path):
+        if not isinstance(row, dict):
+            continue
+        if isinstance(row.get("checkpoint"), str):
+            row["checkpoint"] = str(Path(row["checkpoint"]).resolve())
+        rows.pop(identity := _identity(row), None)  # the newest copy goes last
+        rows[identity] = row
+    return rows
+
+
+def _append(path: Path, rows: list[dict], stored: dict[str, dict]) -> None:
+    """Append ``rows`` to ``path`` (kept if the process dies next) and to ``stored``."""
+    try:
+        append_jsonl(path, rows)
+    except OSError as error:
+        if error.filename is None and error.errno is not None:  # a full disk: name the file
+            raise OSError(error.errno, error.strerror or str(error), str(path)) from error
+        raise
+    for row in rows:
+        stored.pop(identity := _identity(row), None)
+        stored[identity] = row
+
+
+def _compact(path: Path, stored: dict[str, dict]) -> None:
+    """Rewrite ``path`` with one row per identity (atomically) where it has more: duplicates
+    left by an older version, torn lines, replaced rows."""
+    text = "".join(json.dumps(row) + "\n" for row in stored.values())
+    if not path.is_file() or path.read_text() != text:
+        write_text_atomic(path, text)
 
 
 COLUMNS = (
@@ -152,9 +417,10 @@ BASELINE = "predicting the training mean depth"
 def markdown_tables(rows: list[dict]) -> str:
     """One Markdown table per (dataset, units): a row per checkpoint, a column per metric, and
     at the normalised scale a last row for :data:`BASELINE` (the last checkpoint's, whose
-    training statistics are the run's). A run's ``model.safetensors`` holds its last
-    checkpoint's weights: where that checkpoint is in the table, its row says "= final
-    weights" and the duplicate row is left out."""
+    training statistics are the run's). A ``model.safetensors`` whose rows record that it holds
+    the trained weights of a checkpoint in the table (``final_check``,
+    :func:`final_weights_check`: compared by content, same fingerprint and step) is shown as
+    that checkpoint's row, "(= final weights)"; otherwise both rows are shown."""
     parts = []
     for dataset, unit in sorted({(r["dataset"], r["units"]) for r in rows}):
         group = sorted(
@@ -187,19 +453,22 @@ def _samples(row: dict) -> str:
 
 
 def _merge_final_weights(group: list[dict]) -> tuple[list[dict], set[str]]:
-    """Drop each ``model.safetensors`` row whose run's last checkpoint is in ``group``;
-    returns the rows kept and the checkpoints that stand for the final weights."""
-    from mvdepth.runs import RunDir
-
+    """Drop each ``model.safetensors`` row whose ``final_check`` found it equal to a
+    checkpoint whose row (same fingerprint and step) is in ``group``; returns the rows kept
+    and the checkpoints that stand for the final weights. Rows without a comparison (from
+    before it was recorded) are never merged."""
     checkpoints = {r["checkpoint"]: r for r in group}
     kept, finals = [], set()
     for row in group:
-        run = RunDir.of(row["checkpoint"])
-        if Path(row["checkpoint"]) == run.model:
-            saved = run.list_checkpoints()
-            if saved and str(saved[-1]) in checkpoints:
-                finals.add(str(saved[-1]))
-                continue
+        check = row.get("final_check")
+        twin = checkpoints.get(check["checkpoint"]) if check and check.get("equal") else None
+        if (
+            twin is not None
+            and twin.get("fingerprint") == check.get("fingerprint")
+            and twin.get("step") == check.get("step")
+        ):
+            finals.add(twin["checkpoint"])
+            continue
         kept.append(row)
     return kept, finals
 

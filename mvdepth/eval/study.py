@@ -24,6 +24,12 @@ PRoPE ``qk_P+2D__vo_P+2D``). A grid that is a two-level factorial (the ablations
 part in or out) declares it as ``design``, and the table adds each part's main effect and each
 pair's interaction (:func:`factorial_effects`); a factor named in ``contrasts`` gets its levels
 compared with its first, per encoding, paired by seed (:func:`level_contrasts`).
+
+Failure behaviour: the results file is read strictly (:func:`read_record`): a line that is not
+JSON, or not a row of this tool, raises :class:`StudyRecordError` naming the file and the line,
+never an empty table; with ``train=False`` a study that has neither a row there nor a finished
+run folder raises it too, naming the file. Every refusal here is a
+:class:`~mvdepth.errors.UserError` (``mvdepth-study`` prints it as one line, exit status 2).
 """
 
 from __future__ import annotations
@@ -38,15 +44,18 @@ from collections import Counter
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from mvdepth.config import CONFIG_DIR, apply_overrides, compose
+from mvdepth.errors import ConfigError, UserError
 from mvdepth.eval.evaluate import evaluate_checkpoints
 from mvdepth.pe import ENCODING_OPTIONS, resolve_encoding
 from mvdepth.runs import RunDir, config_differences, stored_config
@@ -54,6 +63,20 @@ from mvdepth.utils.io import read_jsonl, write_text_atomic
 from mvdepth.utils.markdown import markdown_table
 
 STUDY_DIR = CONFIG_DIR / "study"
+
+
+class StudyError(UserError, ValueError):
+    """A study that cannot be run as asked: a bad preset, a row or run folder trained with
+    another config than the study asks for now; the message names the preset, row or folder."""
+
+
+class StudyRecordError(StudyError):
+    """A results file that is not a study record (not JSON, not rows of this tool), or one with
+    nothing of the study to tabulate; the message names the file and the line."""
+
+
+class StudyPresetNotFoundError(UserError, FileNotFoundError):
+    """No study preset of that name or path."""
 
 
 @dataclass
@@ -98,14 +121,14 @@ def check_trained_config(stored, run: RunSpec, source: str | Path) -> None:
     """Refuse ``stored`` (the config a run was trained with) if ``run`` would now train another.
 
     Raises:
-        ValueError: naming ``source`` (the results file and row, or the run folder) and each
-            differing key with both values.
+        StudyError: (a ``ValueError``) naming ``source`` (the results file and row, or the
+            run folder) and each differing key with both values.
     """
     now = OmegaConf.create(run.config)
     differences = config_differences(stored_config(stored, like=now), now, WHERE_KEYS)
     if differences:
         listed = "; ".join(f"{key}: {old!r} -> {new!r}" for key, old, new in differences)
-        raise ValueError(
+        raise StudyError(
             f"{source} was trained with another config than the study asks for now "
             f"({len(differences)} differing keys: {listed}); {_REFUSED}"
         )
@@ -205,7 +228,7 @@ class Study:
             check_design(self.design)
         for factor in self.contrasts:
             if len(self.factors.get(factor, {})) < 2:
-                raise ValueError(
+                raise StudyError(
                     f"contrasts: {factor!r} is not a factor of two or more levels "
                     f"(factors: {sorted(self.factors)})"
                 )
@@ -222,7 +245,7 @@ class Study:
             path = STUDY_DIR / f"{preset}.yaml"
         if not path.is_file():
             known = sorted(p.stem for p in STUDY_DIR.glob("*.yaml"))
-            raise FileNotFoundError(f"study preset {preset!r} not found; known: {known}")
+            raise StudyPresetNotFoundError(f"study preset {preset!r} not found; known: {known}")
         own, training = [], []
         for override in overrides:
             key, _, value = override.partition("=")
@@ -234,13 +257,25 @@ class Study:
                 own.append(override)
             else:
                 training.append(override)
-        cfg = OmegaConf.load(path)
-        apply_overrides(cfg, own)
-        data = OmegaConf.to_container(cfg, resolve=True)
+        try:
+            cfg = OmegaConf.load(path)
+            apply_overrides(cfg, own)
+            data = OmegaConf.to_container(cfg, resolve=True)
+        except (OmegaConfBaseException, yaml.YAMLError) as error:  # a preset or override typo
+            where = f"{path} with {own}" if own else str(path)
+            raise ConfigError(f"{where}: {' '.join(str(error).split())}") from error
+        if not isinstance(data, dict):
+            raise StudyError(f"{path}: a study preset is a mapping of keys, got {data!r}")
         data.setdefault("name", path.stem)
         missing = {"experiment", "pes", "seeds"} - set(data)
         if missing:
-            raise ValueError(f"{path}: a study needs {sorted(missing)}")
+            raise StudyError(f"{path}: a study needs {sorted(missing)}")
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise StudyError(
+                f"{path}: unknown study keys {sorted(unknown)}; a study has "
+                f"{sorted(f.name for f in fields(cls))}"
+            )
         data["overrides"] = [*data.get("overrides", []), *training]
         study = cls(**data)
         compose([f"experiment={study.experiment}", *study.overrides])  # raises naming a bad one
@@ -274,11 +309,16 @@ def _pe_overrides(pe) -> tuple[str, list[str]]:
     if isinstance(pe, str):
         return pe, [f"pe={pe}"]
     if not isinstance(pe, dict) or not {"name", "qk", "vo"} <= set(pe):
-        raise ValueError(f"a study PE is a preset name or {{name, qk, vo}}, got {pe!r}")
+        raise StudyError(f"a study PE is a preset name or {{name, qk, vo}}, got {pe!r}")
     unknown = set(pe) - {"name", "qk", "vo", *ENCODING_OPTIONS}
     if unknown:
-        raise ValueError(f"study PE {pe['name']!r}: unknown keys {sorted(unknown)}")
-    resolve_encoding(pe)  # a bad stream or option fails here, before any run starts
+        raise StudyError(f"study PE {pe['name']!r}: unknown keys {sorted(unknown)}")
+    try:
+        resolve_encoding(pe)  # a bad stream or option fails here, before any run starts
+    except UserError:
+        raise
+    except ValueError as error:  # the PE spec's own message names the stream or option
+        raise StudyError(f"study PE {pe['name']!r}: {error}") from error
     name = str(pe["name"])
     fields = ["qk", "vo", *(key for key in ENCODING_OPTIONS if key in pe)]
     return name, ["pe=ablation", f"pe.name={name}", *(f"pe.{key}={pe[key]}" for key in fields)]
@@ -289,31 +329,103 @@ def is_complete(run: RunSpec) -> bool:
 
 
 def train_run(study: Study, run: RunSpec) -> tuple[RunSpec, int]:
-    """Launch one run (its output to ``<run_dir>/train.log``); returns its exit code."""
+    """Launch one run (its output to :attr:`mvdepth.runs.RunDir.log`, ``<run_dir>/train.log``);
+    returns its exit code."""
     run.run_dir.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     if study.threads_per_run:
         env["OMP_NUM_THREADS"] = str(study.threads_per_run)
-    with open(run.run_dir / "train.log", "a") as log:
+    with open(RunDir(run.run_dir).log, "a") as log:
         code = subprocess.call(
             [*study.launch, *run.overrides], stdout=log, stderr=subprocess.STDOUT, env=env
         )
     return run, code
 
 
+_ROW_KEYS = tuple(f.name for f in fields(RunResult))
+_REQUIRED_ROW_KEYS = tuple(
+    f.name for f in fields(RunResult) if f.default is MISSING and f.default_factory is MISSING
+)
+
+
+def _record_rows(path: Path) -> dict[str, dict]:
+    """The rows of a study's results file by run folder, each checked to be a
+    :class:`RunResult` (``{}`` when the file does not exist).
+
+    Raises:
+        StudyRecordError: naming the file and the line for a line that is not JSON, not a JSON
+            object, or lacks (or has unknown) keys of a row; the file for one that is not text.
+        OSError: a file that cannot be read (a folder, no permission), with its name.
+    """
+    path = Path(path)
+    if not path.exists():
+        return {}
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as error:
+        raise StudyRecordError(
+            f"{path}: not a results file of mvdepth-study (not UTF-8 text: byte {error.start})"
+        ) from None
+    rows = {}
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        where = f"{path}, line {number}"
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as error:
+            raise StudyRecordError(
+                f"{where}: not JSON ({error.msg} at column {error.colno}); a results file of "
+                "mvdepth-study holds one JSON object per run"
+            ) from None
+        _check_row(row, where)
+        rows[row["run"]] = row
+    return rows
+
+
+def _check_row(row, where: str) -> None:
+    """Raise :class:`StudyRecordError` at ``where`` unless ``row`` reads as a
+    :class:`RunResult`."""
+    if not isinstance(row, dict):
+        raise StudyRecordError(
+            f"{where}: not a row of mvdepth-study (a JSON object with keys "
+            f"{list(_REQUIRED_ROW_KEYS)}), got a JSON {type(row).__name__}"
+        )
+    missing = [key for key in _REQUIRED_ROW_KEYS if key not in row]
+    unknown = sorted(set(row) - set(_ROW_KEYS))
+    if missing or unknown:
+        found = f"no {missing}" if missing else ""
+        found += ("; " if found else "") + (f"unknown keys {unknown}" if unknown else "")
+        raise StudyRecordError(f"{where}: not a row of mvdepth-study ({found})")
+    try:
+        if not isinstance(row["run"], str) or not isinstance(row["settings"], list):
+            raise TypeError("run must be a string, settings a list")
+        RunResult.from_json(row)
+    except (TypeError, ValueError, AttributeError, KeyError) as error:
+        raise StudyRecordError(
+            f"{where}: not a row of mvdepth-study ({type(error).__name__}: {error})"
+        ) from None
+
+
+def read_record(path: Path) -> dict[str, RunResult]:
+    """Every row of a study's results file, by run folder (:func:`_record_rows` checks them)."""
+    return {run: RunResult.from_json(row) for run, row in _record_rows(path).items()}
+
+
 def read_results(path: Path, runs: list[RunSpec], out: Path) -> dict[str, RunResult]:
     """The rows of ``path`` that belong to ``runs`` (by folder), checked: a row recorded with
-    other settings than the run would now have raises, naming the row and what differs."""
+    other settings than the run would now have raises :class:`StudyError`, naming the row and
+    what differs; a file that is not a study record raises :class:`StudyRecordError`
+    (:func:`read_record`)."""
     expected = {_key(run, out): run for run in runs}
     results = {}
-    for row in read_jsonl(path):
-        result = RunResult.from_json(row)
+    for result in read_record(path).values():
         run = expected.get(result.run)
         if run is None:
             continue  # another preset's row, or a run no longer in the grid: kept, not used
         if result.settings != run.settings:
             changed = sorted(set(result.settings) ^ set(run.settings))
-            raise ValueError(
+            raise StudyError(
                 f"{path}: the row of {result.run} was trained with other settings than the "
                 f"study asks for now ({', '.join(changed)}); {_REFUSED}"
             )
@@ -322,7 +434,7 @@ def read_results(path: Path, runs: list[RunSpec], out: Path) -> dict[str, RunRes
             check_trained_config(result.config, run, source)
         elif result.scores and max(result.scores) != (steps := run.config["train"]["steps"]):
             # A row from before rows kept their config: its length at least is on record.
-            raise ValueError(
+            raise StudyError(
                 f"{source} was trained for {max(result.scores)} steps, the study asks for "
                 f"{steps} now; {_REFUSED}"
             )
@@ -334,8 +446,12 @@ def _key(run: RunSpec, out: Path) -> str:
     return run.run_dir.relative_to(out).as_posix()
 
 
-def collect_result(run: RunSpec, out: Path, metric: str) -> RunResult:
-    """The :class:`RunResult` of a finished, evaluated run folder."""
+def collect_result(
+    run: RunSpec, out: Path, metric: str, rows: list[dict] | None = None
+) -> RunResult:
+    """The :class:`RunResult` of a finished, evaluated run folder (its scores from ``rows``,
+    the rows :func:`~mvdepth.eval.evaluate.evaluate_checkpoints` returned, else from its
+    ``eval/results.jsonl``)."""
     from mvdepth.eval.curves import load_runs
 
     (loaded,) = load_runs([run.run_dir])
@@ -345,14 +461,16 @@ def collect_result(run: RunSpec, out: Path, metric: str) -> RunResult:
     }
     return RunResult(
         _key(run, out), run.pe, run.seed, run.levels, run.settings, loaded.name, metric,
-        _scores(run.run_dir, metric), curves, RunDir(run.run_dir).read_machines(),
+        _scores(run.run_dir, metric, rows), curves, RunDir(run.run_dir).read_machines(),
         _what_is_trained(OmegaConf.load(RunDir(run.run_dir).config)),
     )  # fmt: skip
 
 
-def _scores(run_dir: Path, metric: str) -> dict[int, float]:
-    """``{step: value}`` of the run's evaluated checkpoints (final weights as the last step)."""
-    rows = read_jsonl(RunDir(run_dir).eval / "results.jsonl")
+def _scores(run_dir: Path, metric: str, rows: list[dict] | None = None) -> dict[int, float]:
+    """``{step: value}`` of the run's evaluated checkpoints (final weights as the last step):
+    from ``rows`` (one evaluation's: the files as they are, one settings) where given."""
+    if rows is None:
+        rows = read_jsonl(RunDir(run_dir).eval / "results.jsonl")
     scores: dict[int, float] = {}
     final = None
     for r in rows:
@@ -381,13 +499,23 @@ def run_study(
     is there is evaluated, e.g. while another process trains), evaluate every finished
     checkpoint, record the runs in ``results`` (default ``<out>/results.jsonl``; finished
     folders missing from it before anything trains, then each run as soon as it finishes, so a
-    study stopped halfway keeps every finished run), write the table and figures."""
+    study stopped halfway keeps every finished run), write the table and figures.
+
+    Raises :class:`StudyRecordError` for a ``results`` file that is not a study record (naming
+    the line), and with ``train`` false when there is nothing of the study to tabulate (no row
+    in ``results``, no finished run folder), naming the file."""
     from tqdm.auto import tqdm
 
     out = Path(out)
     results = Path(results) if results else out / "results.jsonl"
     runs = study.runs(out)
     recorded = read_results(results, runs, out)
+    if not train and not recorded and not any(is_complete(r) for r in runs):
+        raise StudyRecordError(
+            f"{results}: no row of study {study.name!r} ({len(runs)} runs under {out}) and no "
+            "finished run folder there: nothing to tabulate; train without --no-train, or name "
+            "the study's record with --results and its folder with --out"
+        )
     for run in runs:  # before anything trains: a stale finished folder is never tabulated
         if is_complete(run):
             check_trained_config(OmegaConf.load(RunDir(run.run_dir).config), run, run.run_dir)
@@ -395,8 +523,10 @@ def run_study(
 
     def record(run: RunSpec) -> None:
         files = RunDir(run.run_dir)
-        evaluate_checkpoints(files.model_files(), files.eval, items=items, units=("normalised",))
-        recorded[_key(run, out)] = collect_result(run, out, study.metric)
+        rows = evaluate_checkpoints(
+            files.model_files(), files.eval, items=items, units=("normalised",)
+        )
+        recorded[_key(run, out)] = collect_result(run, out, study.metric, rows)
         _write_results(results, recorded)
 
     # Finished folders missing from the record (moved in, or left by a study stopped before it
@@ -462,7 +592,7 @@ def torch_threads(count: int) -> Iterator[None]:
 def _write_results(path: Path, results: dict[str, RunResult]) -> None:
     """Rewrite ``path`` with ``results`` merged into the rows it has (rows of runs outside this
     study are kept), atomically, one row per run folder, in folder order."""
-    rows = {row["run"]: row for row in read_jsonl(path)}
+    rows = _record_rows(path)
     rows.update({key: result.to_json() for key, result in results.items()})
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, "".join(json.dumps(rows[key]) + "\n" for key in sorted(rows)))
@@ -519,7 +649,7 @@ def check_design(design: dict[str, list[str]]) -> None:
     subsets = Counter(frozenset(ps) for ps in design.values())
     repeated = [sorted(s) for s, n in subsets.items() if n > 1]
     if repeated or len(subsets) != 2 ** len(parts):
-        raise ValueError(
+        raise StudyError(
             f"design: not a full factorial in {parts}: {len(design)} encodings for "
             f"{2 ** len(parts)} subsets" + (f", repeated {repeated}" if repeated else "")
         )

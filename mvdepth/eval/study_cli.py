@@ -13,6 +13,12 @@ same command again skips finished runs and evaluations and resumes interrupted o
 finished run is also recorded in the results file (``<out>/results.jsonl`` unless ``--results``
 names another): a run recorded there is not trained again even if its folder is gone, so a study
 continues in another session or on another machine from that file alone.
+
+A user error ends with one line ``mvdepth-study: <message>`` and exit status 2: an unknown
+preset or a bad override, a results file that is not a study record (naming the file and the
+line), ``--no-train`` with nothing of the study recorded or finished (naming the file), a row
+trained with another config than the study asks for now. Runs that fail to train are reported
+and the others go on; the command then exits with status 1.
 """
 
 from __future__ import annotations
@@ -20,12 +26,18 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from mvdepth.eval.cli import positive_int
 from mvdepth.eval.study import Study, run_study
+from mvdepth.utils.cli import one_line_errors
+
+PROG = "mvdepth-study"
 
 
+@one_line_errors(PROG)
 def main(argv: list[str] | None = None) -> None:
+    """Run the study, print its table; a user error ends in one line, exit status 2."""
     parser = argparse.ArgumentParser(
-        prog="mvdepth-study",
+        prog=PROG,
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -36,8 +48,12 @@ def main(argv: list[str] | None = None) -> None:
         help="the preset's keys (seeds=[0,1]), pe=/seed= for one cell, or training overrides",
     )
     parser.add_argument("--out", type=Path, help="study folder (default: runs/study-<name>)")
-    parser.add_argument("--jobs", type=int, default=1, help="runs trained at the same time")
-    parser.add_argument("--items", type=int, help="evaluate at most this many samples per set")
+    parser.add_argument(
+        "--jobs", type=positive_int, default=1, help="runs trained at the same time"
+    )
+    parser.add_argument(
+        "--items", type=positive_int, help="evaluate at most this many samples per set"
+    )
     parser.add_argument(
         "--results", type=Path, help="the study's record (default: <out>/results.jsonl)"
     )
@@ -55,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
     print((out / "table.md").read_text())
     print("figures:", ", ".join(str(p) for p in result["figures"]))
     if result["failed"]:
-        raise SystemExit(f"{len(result['failed'])} run(s) failed: {result['failed']}")
+        raise SystemExit(f"{PROG}: {len(result['failed'])} run(s) failed: {result['failed']}")
 
 
 if __name__ == "__main__":
