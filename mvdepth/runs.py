@@ -552,12 +552,16 @@ def seeded_model(cfg: DictConfig) -> torch.nn.Module:
 
 
 def load_trainable_weights(model: torch.nn.Module, weights: dict, source: str | Path) -> None:
-    """Load a checkpoint's trainable weights; every trainable parameter must be there."""
+    """Load a checkpoint's trainable weights; every trainable parameter must be there
+    (:class:`mvdepth.model.build.ModelMismatchError` naming ``source`` otherwise)."""
+    from mvdepth.model.build import ModelMismatchError, check_weights_fit
+
+    check_weights_fit(model, weights, source)
     missing, unexpected = model.load_state_dict(weights, strict=False)
     trainable = {n for n, p in model.named_parameters() if p.requires_grad}
     lacking = sorted(trainable & set(missing))
     if unexpected or lacking:
-        raise RuntimeError(
+        raise ModelMismatchError(
             f"{source} does not match this model: missing {lacking[:5]}, "
             f"unexpected {sorted(unexpected)[:5]}"
         )

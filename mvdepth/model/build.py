@@ -6,10 +6,34 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
+from mvdepth.errors import UserError
 from mvdepth.model.aggregator import Aggregator
 from mvdepth.model.backbone import DinoBackbone, load_state_dict_file
 from mvdepth.model.depth_model import MVDepthModel
 from mvdepth.model.dpt_head import DPTHead
+
+
+class ModelMismatchError(UserError, ValueError):
+    """A weights file of another model than the config builds (other sizes or names)."""
+
+
+def check_weights_fit(model, state: Mapping, source: str | Path) -> None:
+    """Refuse ``state`` whose tensors have other shapes than ``model``'s of the same name (a
+    run of another size), naming the file, how many differ and one of them; torch's own error
+    is a list of every mismatch."""
+    own = model.state_dict()
+    differ = [
+        (name, list(tensor.shape), list(own[name].shape))
+        for name, tensor in state.items()
+        if name in own and tuple(tensor.shape) != tuple(own[name].shape)
+    ]
+    if differ:
+        name, stored, built = differ[0]
+        raise ModelMismatchError(
+            f"{source}: weights of another model than its config builds: {len(differ)} tensors "
+            f"differ in shape (e.g. {name}: {stored} in the file, {built} in the model); load it "
+            "with the config of the run it comes from"
+        )
 
 
 def _plain(cfg) -> dict:
@@ -79,11 +103,12 @@ def load_model_weights(model: MVDepthModel, path: str | Path) -> None:
     initialisation.
     """
     state = load_state_dict_file(path)
+    check_weights_fit(model, state, path)
     missing, unexpected = model.load_state_dict(state, strict=False)
     if not any(key.startswith(model.ADDED_PREFIXES) for key in state):
         missing = [key for key in missing if not key.startswith(model.ADDED_PREFIXES)]
     if missing or unexpected:
-        raise ValueError(
+        raise ModelMismatchError(
             f"{path}: does not match the model: {len(missing)} missing keys "
             f"(e.g. {missing[:3]}), {len(unexpected)} unexpected keys (e.g. {unexpected[:3]})"
         )
