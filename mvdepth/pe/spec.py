@@ -55,6 +55,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
+from mvdepth.errors import UserError
+
+
+class EncodingError(UserError, ValueError):
+    """A PE stream, option or preset that does not describe an encoding (the message names it)."""
+
+
 CAMERA_PARTS = ("KRt", "Rt", "KR", "Kt", "K", "R", "t")
 _PART_ALIASES = {"P": "KRt"}
 
@@ -120,21 +127,21 @@ class StreamSpec:
     def check_head_dim(self, head_dim: int, name: str) -> None:
         """Raise ``ValueError`` if ``head_dim`` does not fit this stream."""
         if self.camera is not None and self.rope and head_dim % 2:
-            raise ValueError(f"head dim {head_dim} must be even for {name} stream '{self}'")
+            raise EncodingError(f"head dim {head_dim} must be even for {name} stream '{self}'")
         camera_dims, rope_dims = self.layout(head_dim)
         if self.camera is not None:
             if self.camera.kind == "tadd" and camera_dims < 6:
-                raise ValueError(
+                raise EncodingError(
                     f"head dim {head_dim} leaves {camera_dims} camera dims for {name} stream "
                     f"'{self}'; tAdd needs at least one 6-block"
                 )
             if self.camera.kind != "tadd" and camera_dims % 4:
-                raise ValueError(
+                raise EncodingError(
                     f"head dim {head_dim} leaves {camera_dims} camera dims for {name} stream "
                     f"'{self}'; they must be a multiple of 4"
                 )
         if self.rope and (rope_dims % 4 or rope_dims == 0):
-            raise ValueError(
+            raise EncodingError(
                 f"head dim {head_dim} leaves {rope_dims} RoPE dims for {name} stream '{self}'; "
                 "2D RoPE needs a multiple of 4 (two axes of rotate-half pairs)"
             )
@@ -162,25 +169,25 @@ class EncodingSpec:
             ("tadd_attention", TADD_ATTENTION),
         ):
             if getattr(self, field) not in allowed:
-                raise ValueError(
+                raise EncodingError(
                     f"encoding option {field}={getattr(self, field)!r}: expected one of "
                     f"{', '.join(allowed)}"
                 )
         if not (isinstance(self.angle_scale, int | float) and 0 < self.angle_scale < math.inf):
-            raise ValueError(f"angle_scale must be a positive number, got {self.angle_scale!r}")
+            raise EncodingError(f"angle_scale must be a positive number, got {self.angle_scale!r}")
         streams = (self.qk, self.vo)
         if self.cameras == "ray":
             if not any(s.camera for s in streams):
-                raise ValueError("cameras=ray needs a camera term in the qk or vo stream")
+                raise EncodingError("cameras=ray needs a camera term in the qk or vo stream")
             for role, stream in zip(("qk", "vo"), streams, strict=True):
                 camera = stream.camera
                 if camera and "K" in camera.parts + camera.translation:
-                    raise ValueError(
+                    raise EncodingError(
                         f"{role} stream '{stream}' names K, but ray frames (cameras=ray) have no "
                         "intrinsics; use Rt, R or t (e.g. tadd(R,t))"
                     )
         if self.rope_positions == "angles" and not any(s.rope for s in streams):
-            raise ValueError("rope_positions=angles needs a 2D term in the qk or vo stream")
+            raise EncodingError("rope_positions=angles needs a 2D term in the qk or vo stream")
         if self.tadd_attention == "blockwise":
             tadd_qk = self.qk.camera is not None and self.qk.camera.kind == "tadd"
             vo_fits = self.vo.is_identity or (
@@ -189,7 +196,7 @@ class EncodingSpec:
                 and self.vo.rope == self.qk.rope
             )
             if not tadd_qk or not vo_fits:
-                raise ValueError(
+                raise EncodingError(
                     f"tadd_attention=blockwise splits the scores into tAdd's rotation and "
                     f"translation dims: it needs tadd on qk and on vo with the same 2D term (or "
                     f"a plain vo), got qk={self.qk} vo={self.vo}"
@@ -259,7 +266,7 @@ _TERM_RE = re.compile(r"^(dual|tadd)\((.*)\)$")
 def parse_stream(text: str) -> StreamSpec:
     """Parse a stream string (grammar in the module docstring)."""
     if not isinstance(text, str) or not text.strip():
-        raise ValueError(f"a PE stream must be a non-empty string, got {text!r}")
+        raise EncodingError(f"a PE stream must be a non-empty string, got {text!r}")
     camera: CameraTerm | None = None
     rope = False
     for raw in text.replace(" ", "").split("+"):
@@ -268,12 +275,12 @@ def parse_stream(text: str) -> StreamSpec:
             continue
         if term.lower() == "2d":
             if rope:
-                raise ValueError(f"PE stream {text!r} names 2D twice")
+                raise EncodingError(f"PE stream {text!r} names 2D twice")
             rope = True
             continue
         new = _parse_camera_term(term, text)
         if camera is not None:
-            raise ValueError(f"PE stream {text!r} has two camera terms; use one")
+            raise EncodingError(f"PE stream {text!r} has two camera terms; use one")
         camera = new
     return StreamSpec(camera=camera, rope=rope)
 
@@ -285,7 +292,7 @@ def _parse_camera_term(term: str, text: str) -> CameraTerm:
     if match is None:
         parts = _PART_ALIASES.get(term, term)
         if parts not in CAMERA_PARTS:
-            raise ValueError(
+            raise EncodingError(
                 f"unknown term {term!r} in PE stream {text!r}; expected none, 2D, one of "
                 f"{', '.join(CAMERA_PARTS)} (or P), dual(<parts>) or tadd(<rot>,<trans>)"
             )
@@ -294,13 +301,13 @@ def _parse_camera_term(term: str, text: str) -> CameraTerm:
     if kind == "dual":
         parts = _PART_ALIASES.get(inner, inner)
         if parts not in CAMERA_PARTS:
-            raise ValueError(f"dual() takes one of {', '.join(CAMERA_PARTS)}, got {inner!r}")
+            raise EncodingError(f"dual() takes one of {', '.join(CAMERA_PARTS)}, got {inner!r}")
         return CameraTerm("dual", parts)
     pieces = inner.split(",")
     if inner in ("KRt", "P"):
         pieces = ["KR", "Kt"]
     if len(pieces) != 2 or pieces[0] not in ("KR", "R") or pieces[1] not in ("Kt", "t"):
-        raise ValueError(
+        raise EncodingError(
             f"tadd takes (<rot>,<trans>) with rot in KR, R and trans in Kt, t; got tadd({inner})"
         )
     return CameraTerm("tadd", pieces[0], pieces[1])
@@ -319,7 +326,7 @@ def _read_presets() -> dict[str, dict]:
             continue
         preset = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
         if preset.pop("name", None) != path.stem:
-            raise ValueError(f"{path}: its name must be {path.stem!r}")
+            raise EncodingError(f"{path}: its name must be {path.stem!r}")
         presets[path.stem] = preset
     return presets
 
@@ -345,7 +352,7 @@ def resolve_encoding(encoding: str | EncodingSpec | Mapping) -> EncodingSpec:
         if "=" in encoding:
             fields = dict(item.split("=", 1) for item in encoding.split(";") if item)
             return resolve_encoding(fields)
-        raise ValueError(
+        raise EncodingError(
             f"unknown encoding {encoding!r}; presets are {', '.join(ENCODINGS)}, or pass "
             "'qk=<stream>;vo=<stream>'"
         )
@@ -355,7 +362,7 @@ def resolve_encoding(encoding: str | EncodingSpec | Mapping) -> EncodingSpec:
             return resolve_encoding(encoding["name"])
         unknown = keys - {"qk", "vo", *ENCODING_OPTIONS}
         if not {"qk", "vo"} <= keys or unknown:
-            raise ValueError(
+            raise EncodingError(
                 f"an encoding mapping needs the keys qk and vo (optionally name, "
                 f"{', '.join(ENCODING_OPTIONS)}), got {sorted(encoding)}"
             )
@@ -364,7 +371,7 @@ def resolve_encoding(encoding: str | EncodingSpec | Mapping) -> EncodingSpec:
             try:
                 options["angle_scale"] = float(options["angle_scale"])
             except (TypeError, ValueError):
-                raise ValueError(
+                raise EncodingError(
                     f"angle_scale must be a number, got {options['angle_scale']!r}"
                 ) from None
         return EncodingSpec(
@@ -373,6 +380,6 @@ def resolve_encoding(encoding: str | EncodingSpec | Mapping) -> EncodingSpec:
             name=str(encoding.get("name", "") or ""),
             **{k: v if k == "angle_scale" else str(v) for k, v in options.items()},
         )
-    raise ValueError(
+    raise EncodingError(
         f"encoding must be a preset name, a mapping or an EncodingSpec, got {encoding!r}"
     )
