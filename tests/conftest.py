@@ -45,6 +45,15 @@ def random_qkv(shape, *, seed: int = 1, dtype=torch.float64):
     return tuple(torch.randn(*shape, generator=g, dtype=torch.float64).to(dtype) for _ in range(3))
 
 
+@pytest.fixture(scope="session")
+def finished_run(tmp_path_factory):
+    """One finished tiny run for the session (:func:`helpers.train_finished_run`): copy it
+    (:func:`helpers.copy_run`) before changing it."""
+    from helpers import train_finished_run
+
+    return train_finished_run(tmp_path_factory.mktemp("finished-run"))
+
+
 @pytest.fixture
 def generator() -> torch.Generator:
     return torch.Generator().manual_seed(1234)

@@ -33,3 +33,20 @@ def train_command(run_dir: str | Path, *overrides: str) -> list[str]:
         f"run_dir={run_dir}",
         *overrides,
     ]
+
+
+def train_finished_run(run_dir: str | Path) -> Path:
+    """A finished tiny run in ``run_dir``: checkpoints at steps 1 and 2, and model.safetensors."""
+    from mvdepth.train.trainer import Trainer
+
+    config = tiny_config(run_dir, "train.steps=2", "train.save_every=1", "train.val_every=2")
+    Trainer(config).run()
+    return Path(run_dir)
+
+
+def copy_run(run: Path, to: Path) -> Path:
+    """A copy of the run folder ``run`` at ``to`` (to break without touching a shared one)."""
+    import shutil
+
+    shutil.copytree(run, to)
+    return to

@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import errno
 import json
-import shutil
 import threading
 from pathlib import Path
 
 import pytest
-from helpers import tiny_config
+from helpers import copy_run, tiny_config
 
 from mvdepth.eval import cli as eval_cli
 from mvdepth.eval.evaluate import (
@@ -20,21 +19,7 @@ from mvdepth.eval.evaluate import (
     evaluate_checkpoints,
 )
 from mvdepth.runs import read_checkpoint
-from mvdepth.train.trainer import Trainer
 from mvdepth.utils.io import read_jsonl, save_safetensors_atomic
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory) -> Path:
-    """A finished tiny run: checkpoints at steps 1 and 2, and model.safetensors."""
-    run_dir = tmp_path_factory.mktemp("run")
-    Trainer(tiny_config(run_dir, "train.steps=2", "train.save_every=1", "train.val_every=2")).run()
-    return run_dir
-
-
-def copy_run(run: Path, to: Path) -> Path:
-    shutil.copytree(run, to)
-    return to
 
 
 def fails_in_one_line(capsys, argv: list[str], prog: str = "mvdepth-eval") -> str:
@@ -59,10 +44,10 @@ def normalised_table(out: Path) -> str:
     return (out / "results.md").read_text().split("### synthetic (normalised scale)")[1]
 
 
-def test_replaced_final_weights_are_not_shown_as_the_last_checkpoint(tiny_run, tmp_path):
+def test_replaced_final_weights_are_not_shown_as_the_last_checkpoint(finished_run, tmp_path):
     """model.safetensors stands for the last checkpoint only when it holds its trained
     weights, compared tensor by tensor."""
-    run = copy_run(tiny_run, tmp_path / "run")
+    run = copy_run(finished_run, tmp_path / "run")
     out = tmp_path / "eval"
     eval_cli.main([str(run), "--out", str(out)])
     # Unchanged: one row stands for both, and the rows say what was compared.
@@ -91,11 +76,11 @@ def test_replaced_final_weights_are_not_shown_as_the_last_checkpoint(tiny_run, t
     assert rows[0]["final_check"]["differs"] == f"{key} (values)"
 
 
-def test_two_evaluations_into_one_out_never_double_a_row(tiny_run, tmp_path):
+def test_two_evaluations_into_one_out_never_double_a_row(finished_run, tmp_path):
     """A row is identified by its file (path, fingerprint), set, units and settings: however
     often one evaluates into one --out, each is there once."""
     out = tmp_path / "eval"
-    eval_cli.main([str(tiny_run), "--out", str(out)])
+    eval_cli.main([str(finished_run), "--out", str(out)])
     lines = (out / "results.jsonl").read_text()
     table = (out / "results.md").read_text()
     assert len(json.loads((out / "results.json").read_text())) == 3 * 2  # 3 files x 2 units
@@ -103,13 +88,13 @@ def test_two_evaluations_into_one_out_never_double_a_row(tiny_run, tmp_path):
     # re-evaluation keeps one row per identity, in the tables and in results.jsonl.
     with open(out / "results.jsonl", "a") as f:
         f.write(lines)
-    eval_cli.main([str(tiny_run), "--out", str(out)])
+    eval_cli.main([str(finished_run), "--out", str(out)])
     assert len(json.loads((out / "results.json").read_text())) == 3 * 2
     assert (out / "results.md").read_text() == table
     assert (out / "results.jsonl").read_text() == lines
 
 
-def test_a_second_evaluator_of_one_out_refuses(tiny_run, tmp_path, monkeypatch, capsys):
+def test_a_second_evaluator_of_one_out_refuses(finished_run, tmp_path, monkeypatch, capsys):
     """Two evaluators at once would each append every row: the second refuses at once, naming
     the first (an OS lock on ``<out>/.lock``), and the first's rows are there once."""
     import mvdepth.eval.evaluate as evaluate
@@ -126,7 +111,7 @@ def test_a_second_evaluator_of_one_out_refuses(tiny_run, tmp_path, monkeypatch, 
         return real(*args, **kwargs)
 
     monkeypatch.setattr(evaluate, "evaluate_dataset", held)
-    weights = str(tiny_run / "model.safetensors")
+    weights = str(finished_run / "model.safetensors")
     second = tmp_path / "second"
     first = threading.Thread(target=evaluate_checkpoints, args=([weights], second))
     first.start()
@@ -150,22 +135,24 @@ def test_a_second_evaluator_of_one_out_refuses(tiny_run, tmp_path, monkeypatch, 
     [("--items", "0"), ("--items", "-1"), ("--max-depth", "-1"), ("--max-depth", "0"),
      ("--max-depth", "nan")],
 )  # fmt: skip
-def test_arguments_that_evaluate_nothing_are_refused(tiny_run, tmp_path, capsys, argument, value):
+def test_arguments_that_evaluate_nothing_are_refused(
+    finished_run, tmp_path, capsys, argument, value
+):
     out = tmp_path / "eval"
     with pytest.raises(SystemExit) as exit_info:
-        eval_cli.main([str(tiny_run / "model.safetensors"), "--out", str(out), argument, value])
+        eval_cli.main([str(finished_run / "model.safetensors"), "--out", str(out), argument, value])
     assert exit_info.value.code == 2
     assert f"argument {argument}: must be" in capsys.readouterr().err
     assert not out.exists()
     with pytest.raises(EvalInputError, match=argument.strip("-").replace("-", "_")):
         evaluate_checkpoints(
-            [tiny_run / "model.safetensors"], out, **{argument.strip("-").replace("-", "_"): 0}
+            [finished_run / "model.safetensors"], out, **{argument.strip("-").replace("-", "_"): 0}
         )
 
 
-def test_an_evaluation_of_no_sample_is_an_error_naming_the_sets(tiny_run, tmp_path, capsys):
+def test_an_evaluation_of_no_sample_is_an_error_naming_the_sets(finished_run, tmp_path, capsys):
     out = tmp_path / "eval"
-    weights = str(tiny_run / "model.safetensors")
+    weights = str(finished_run / "model.safetensors")
     line = fails_in_one_line(capsys, [weights, "--out", str(out), "data.val.0.items=0"])
     assert "no sample was evaluated" in line and "synthetic: 0 of 0 samples" in line
     assert not (out / "results.md").exists()  # no NaN table
@@ -176,10 +163,10 @@ def test_an_evaluation_of_no_sample_is_an_error_naming_the_sets(tiny_run, tmp_pa
     assert rows[0]["samples"] == 2
 
 
-def test_weights_of_another_model_size_are_an_error(tiny_run, tmp_path, capsys):
+def test_weights_of_another_model_size_are_an_error(finished_run, tmp_path, capsys):
     from mvdepth.runs import seeded_model
 
-    run = copy_run(tiny_run, tmp_path / "run")
+    run = copy_run(finished_run, tmp_path / "run")
     bigger = seeded_model(
         tiny_config(tmp_path / "x", "model.backbone.embed_dim=64", "model.aggregator.embed_dim=64")
     )
@@ -193,8 +180,8 @@ def test_weights_of_another_model_size_are_an_error(tiny_run, tmp_path, capsys):
     fails_in_one_line(capsys, [str(run), "--out", str(tmp_path / "all")])
 
 
-def test_an_unreadable_checkpoint_is_skipped_unless_all_are(tiny_run, tmp_path, capsys):
-    run = copy_run(tiny_run, tmp_path / "run")
+def test_an_unreadable_checkpoint_is_skipped_unless_all_are(finished_run, tmp_path, capsys):
+    run = copy_run(finished_run, tmp_path / "run")
     broken = run / "checkpoints" / "checkpoint-00000001.pt"
     broken.write_bytes(broken.read_bytes()[:1000])  # truncated
     out = tmp_path / "eval"
@@ -206,8 +193,8 @@ def test_an_unreadable_checkpoint_is_skipped_unless_all_are(tiny_run, tmp_path, 
     assert "no file could be evaluated (1 tried)" in line and str(broken) in line
 
 
-def test_user_errors_end_in_one_line(tiny_run, tmp_path, capsys, monkeypatch):
-    weights = str(tiny_run / "model.safetensors")
+def test_user_errors_end_in_one_line(finished_run, tmp_path, capsys, monkeypatch):
+    weights = str(finished_run / "model.safetensors")
     out = str(tmp_path / "eval")
     missing = tmp_path / "missing"
     line = fails_in_one_line(capsys, [str(missing)])
