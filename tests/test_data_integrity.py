@@ -6,6 +6,7 @@ import gzip
 import json
 import logging
 import os
+import re
 
 import numpy as np
 import pytest
@@ -245,3 +246,146 @@ def test_index_records_its_keys_and_sources(tmp_path):
     loaded = SceneIndex.load(path)
     assert loaded.keys == [f"split_0/{UUIDS[0]}/hanwen"] and list(loaded.sources) == loaded.keys
     assert loaded.sources == dataset.full_index.sources
+
+
+# --- the readers refuse what would block, explode or be made up ------------------------------
+
+
+def _png_claiming(width: int, height: int) -> bytes:
+    """A PNG of a few hundred bytes whose header claims ``width x height`` RGB pixels."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        crc = struct.pack(">I", zlib.crc32(kind + data))
+        return struct.pack(">I", len(data)) + kind + data + crc
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(bytes(1000))) + chunk(b"IEND", b"")
+    )  # fmt: skip
+
+
+def _photo_jpeg(**params) -> bytes:
+    """A 518x392 JPEG with photo-like content (smooth gradients and texture)."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    y, x = np.mgrid[0:392, 0:518]
+    image = np.stack([x * 255 // 518, y * 255 // 392, (x + y) % 256], -1).astype(np.uint8)
+    image = cv2.GaussianBlur(image + rng.integers(0, 40, image.shape, dtype=np.uint8), (5, 5), 0)
+    flags = [getattr(cv2, f"IMWRITE_JPEG_{key.upper()}") for key in params]
+    options = [v for pair in zip(flags, params.values(), strict=True) for v in pair]
+    return cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90, *options])[1].tobytes()
+
+
+def _garbage_body(data: bytes, size: int, seed: int, top: int = 256) -> bytes:
+    """``data`` with ``size`` random bytes (each below ``top``) written over the middle of its
+    entropy-coded segment; the headers and the FFD9 end marker are kept."""
+    start = data.index(b"\xff\xda")
+    start += 2 + int.from_bytes(data[start + 2 : start + 4], "big")
+    middle = (start + len(data) - 2) // 2
+    noise = np.random.default_rng(seed).integers(0, top, size, dtype=np.uint8).tobytes()
+    bad = data[: middle - size // 2] + noise + data[middle - size // 2 + size :]
+    assert len(bad) == len(data) and bad.endswith(b"\xff\xd9") and bad[:600] == data[:600]
+    return bad
+
+
+def test_a_fifo_in_place_of_a_file_is_refused_not_waited_on(tmp_path):
+    """A named pipe where an image, depth map, mask or JSON belongs would block the loader
+    forever: every reader refuses it at once, naming it (so do a folder and a missing file)."""
+    import threading
+
+    from mvdepth.data import readers
+
+    fifo = tmp_path / "frame.png"
+    os.mkfifo(fifo)
+    for read in (readers.read_rgb, readers.read_png16, readers.read_mask, readers.read_json):
+        outcome = []
+
+        def call(read=read, outcome=outcome):
+            try:
+                read(fifo)
+                outcome.append("decoded")
+            except BadSample as error:
+                outcome.append(str(error))
+
+        worker = threading.Thread(target=call, daemon=True)
+        worker.start()
+        worker.join(5)
+        if worker.is_alive():  # blocked in open(): release it, then fail
+            os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+            worker.join(5)
+        assert outcome and "is not a regular file (a named pipe)" in outcome[0], (read, outcome)
+        assert str(fifo) in outcome[0]
+    with pytest.raises(BadSample, match=f"{tmp_path} is not a regular file \\(a directory\\)"):
+        readers.read_rgb(tmp_path)
+    with pytest.raises(BadSample, match="unreadable image .*absent.png: No such file"):
+        readers.read_rgb(tmp_path / "absent.png")
+
+
+def test_an_image_bomb_is_refused_from_its_header(tmp_path):
+    """A PNG or JPEG whose header claims 40000x40000 (1.6 gigapixels) is refused before it is
+    decoded, naming the file and the limit; OpenCV's own error (its 1-gigapixel cap) becomes a
+    BadSample too."""
+    import cv2
+
+    from mvdepth.data import readers
+
+    bomb = tmp_path / "bomb.png"
+    bomb.write_bytes(_png_claiming(40000, 40000))
+    assert bomb.stat().st_size < 1000
+    with pytest.raises(BadSample, match=r"bomb.png is 40000x40000, over the 100-megapixel limit"):
+        readers.read_rgb(bomb)
+    # A JPEG whose frame header claims 60000x60000.
+    data = bytearray(_photo_jpeg())
+    frame = data.index(b"\xff\xc0") + 5
+    data[frame : frame + 4] = (60000).to_bytes(2, "big") * 2
+    (tmp_path / "bomb.jpg").write_bytes(data)
+    with pytest.raises(BadSample, match=r"bomb.jpg is 60000x60000, over the 100-megapixel"):
+        readers.read_rgb(tmp_path / "bomb.jpg")
+    # Above our limit: OpenCV's own check raises cv2.error, reported as a bad sample.
+    with pytest.raises(cv2.error):
+        cv2.imdecode(np.frombuffer(bomb.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+    readers_limit, readers.MAX_IMAGE_PIXELS = readers.MAX_IMAGE_PIXELS, 10**12
+    try:
+        with pytest.raises(BadSample, match=r"unreadable image .*bomb.png: OpenCV"):
+            readers.read_rgb(bomb)
+    finally:
+        readers.MAX_IMAGE_PIXELS = readers_limit
+
+
+def _write(path, data: bytes):
+    """``path`` with ``data`` written to it."""
+    path.write_bytes(data)
+    return path
+
+
+def test_a_jpeg_with_a_garbage_body_is_refused(tmp_path, capfd):
+    """Random bytes over the middle of a JPEG's entropy-coded data (headers and the FFD9 end
+    marker intact) decode in OpenCV with only a libjpeg warning on stderr; the readers refuse
+    them: garbage holding 0xFF bytes by the marker structure, garbage without any by libjpeg's
+    warning. Whole JPEGs (baseline, progressive, with restart markers) read as OpenCV does."""
+    import cv2
+
+    from mvdepth.data.readers import read_rgb
+
+    for name, params in (
+        ("baseline", {}), ("progressive", {"progressive": 1}), ("restarts", {"rst_interval": 4}),
+    ):  # fmt: skip
+        path = _write(tmp_path / f"{name}.jpg", _photo_jpeg(**params))
+        np.testing.assert_array_equal(read_rgb(path), cv2.imread(str(path))[..., ::-1])
+    data = _photo_jpeg()
+    for kind, bad in (
+        ("markers", _garbage_body(data, 4000, seed=0)),
+        ("no 0xFF", _garbage_body(data, 2000, seed=1, top=255)),
+    ):
+        path = _write(tmp_path / f"garbage-{kind}.jpg", bad)
+        decoded = cv2.imdecode(np.frombuffer(bad, np.uint8), cv2.IMREAD_COLOR)
+        assert decoded is not None and decoded.shape == (392, 518, 3)  # OpenCV alone accepts
+        with pytest.raises(BadSample, match=f"corrupt JPEG {re.escape(str(path))}"):
+            read_rgb(path)
+    capfd.readouterr()
+    read_rgb(tmp_path / "baseline.jpg")
+    assert capfd.readouterr().err == ""  # the warning capture leaves stderr as it was

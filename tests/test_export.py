@@ -153,11 +153,11 @@ def test_predicted_cloud_is_back_in_the_input_world(posed_scene, tmp_path):
     assert np.median(distance) < 5e-3 and np.percentile(distance, 80) < 0.03, np.percentile(
         distance, [50, 80]
     )
-    depth = np.load(tmp_path / "depth" / "view_0.npy")
+    depth = np.load(tmp_path / "depth" / "view_0.png.npy")  # the extension stays in the stem
     truth = item["depths"][0].numpy() * item["scale"]
     assert np.median(np.abs(depth - truth) / truth) < 0.01
-    assert (tmp_path / "depth" / "view_0.png").is_file() and (
-        tmp_path / "confidence" / "view_2.npy"
+    assert (tmp_path / "depth" / "view_0.png.png").is_file() and (
+        tmp_path / "confidence" / "view_2.png.npy"
     ).is_file()
 
 
@@ -186,9 +186,9 @@ def test_predict_command_on_a_colmap_model(posed_scene, tiny_run, tmp_path):
         str(tiny_run), "--images", str(root / "images"), "--cameras", str(root / "sparse"),
         "--out", str(out), "--width", "56", "--confidence-percentile", "50",
     ])  # fmt: skip
-    depth = np.load(out / "depth" / "view_1.npy")
+    depth = np.load(out / "depth" / "view_1.png.npy")
     assert depth.shape == SIZE and depth.dtype == np.float32 and (depth > 0).all()
-    colored = cv2.imread(str(out / "depth" / "view_1.png"))
+    colored = cv2.imread(str(out / "depth" / "view_1.png.png"))
     assert colored.shape == (*SIZE, 3)
     points = trimesh.load(out / "cloud.ply").vertices
     assert abs(len(points) - 3 * SIZE[0] * SIZE[1] / 2) <= 3 * SIZE[0] * SIZE[1] * 0.02
@@ -196,7 +196,7 @@ def test_predict_command_on_a_colmap_model(posed_scene, tiny_run, tmp_path):
     assert (out / "cloud_preview.png").stat().st_size > 5_000
 
 
-def test_bad_inputs(posed_scene, tiny_run, tmp_path):
+def test_bad_inputs(posed_scene, tiny_run, tmp_path, capsys):
     root = posed_scene[0]
     images = tmp_path / "images"
     images.mkdir()
@@ -242,7 +242,7 @@ def test_bad_inputs(posed_scene, tiny_run, tmp_path):
     (fisheye / "cameras.txt").write_text(
         "\n".join(f"{i} OPENCV_FISHEYE 112 84 50 50 56 42 0.1 0 0 0" for i in (1, 2, 3)) + "\n"
     )
-    with pytest.raises(SystemExit, match="fisheye"):
+    with pytest.raises(SystemExit) as stopped:
         predict_cli.main(
             [
                 str(tiny_run),
@@ -254,6 +254,7 @@ def test_bad_inputs(posed_scene, tiny_run, tmp_path):
                 str(tmp_path / "o"),
             ]
         )
+    assert stopped.value.code == 2 and "fisheye" in capsys.readouterr().err
     views = load_posed_views(root / "sparse", root / "images")
     for view in views:
         view.extrinsics = views[0].extrinsics
@@ -463,8 +464,9 @@ def test_cameras_are_checked_against_the_colmap_points(posed_scene, tiny_run, tm
     args = [str(tiny_run), "--images", str(root / "images"), "--cameras", str(model)]
     with pytest.raises(SystemExit) as stopped:
         predict_cli.main([*args, "--out", str(tmp_path / "a")])
-    assert "disagree with the model's own 3D points" in str(stopped.value.code)
-    assert "--skip-camera-check" in str(stopped.value.code) and not (tmp_path / "a").exists()
+    err = capsys.readouterr().err
+    assert stopped.value.code == 2 and "disagree with the model's own 3D points" in err
+    assert "--skip-camera-check" in err and not (tmp_path / "a").exists()
     predict_cli.main([*args, "--out", str(tmp_path / "b"), "--skip-camera-check"])
     assert (tmp_path / "b" / "prediction.json").is_file()
 

@@ -7,6 +7,17 @@ mvdepth-predict RUN --images ... --cameras ... --out ... pe=none   # overrides o
 The model, PE and input width come from the run (its training width unless --width is given);
 overrides change the run's stored config as in mvdepth-train. Writes prediction.json beside the
 outputs: the weights used, the width, the cameras file and the views in order.
+
+Everything is written under --out (and the COLMAP model under --colmap-out): image a.png gives
+depth/a.png.npy, depth/a.png.png, confidence/a.png.npy and sheets/a.png.png, whatever folder
+or absolute path the name has (the extension stays, so a.png and a.jpg differ). Before the
+model is loaded, the command refuses an --out it cannot create or write, two images with one
+output, and any output that would overwrite an input (an image, the list file, a camera file).
+Files already under --out (and earlier predictions' outputs) are never read as images.
+
+A user error (a bad argument, an unreadable or corrupt image, cameras that do not fit, an
+unwritable --out) ends in one line "mvdepth-predict: <message>" and exit status 2
+(MVDEPTH_DEBUG=1 shows the traceback).
 """
 
 from __future__ import annotations
@@ -19,20 +30,29 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mvdepth.export.cameras import CameraFormatError, PosedImage, write_colmap_text
-from mvdepth.export.pointcloud import EmptyCloudError
+from mvdepth.errors import UserError
+from mvdepth.export.cameras import PosedImage, write_colmap_text
 from mvdepth.export.predict import (
     PredictInputError,
     aspect_warning,
     cameras_facing_cloud,
     check_colmap_cameras,
+    check_no_overwrite,
+    check_writable,
+    choose_images,
+    input_files,
     input_width,
-    load_posed_views,
     predict_depth,
+    prediction_files,
     prediction_record,
+    read_views,
     write_prediction,
 )
+from mvdepth.utils.cli import one_line_errors
 from mvdepth.utils.io import write_text_atomic
+
+COLMAP_FILES = ("cameras.txt", "images.txt", "points3D.txt")
+"""What --colmap-out writes (:func:`mvdepth.export.cameras.write_colmap_text`)."""
 
 
 def ply_cloud(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -43,6 +63,7 @@ def ply_cloud(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(cloud.vertices), np.asarray(cloud.colors)[:, :3]
 
 
+@one_line_errors("mvdepth-predict")
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="mvdepth-predict",
@@ -53,13 +74,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("overrides", nargs="*", help="config changes, e.g. pe=none")
     parser.add_argument(
         "--images", type=Path, required=True,
-        help="folder of the images, or a list file of image names (a subset of the cameras')",
+        help="folder of the images, or a list file of image names (a subset of the cameras'); "
+        "files under --out are never inputs",
     )  # fmt: skip
     parser.add_argument(
         "--cameras", type=Path, required=True,
         help="COLMAP sparse model folder, nerfstudio transforms.json or mvdepth camera JSON",
     )  # fmt: skip
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument(
+        "--out", type=Path, required=True,
+        help="output folder: every output is written under it, named by image "
+        "(a.png -> depth/a.png.npy); checked to be writable before the model is loaded",
+    )  # fmt: skip
     parser.add_argument("--width", type=int, help="model input width (default: the training width)")
     parser.add_argument(
         "--confidence-percentile", type=float, default=30.0,
@@ -81,39 +107,47 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     parser.add_argument("--device", help="cpu, cuda, cuda:1 (default: cuda if available)")
     args = parser.parse_intermixed_args(argv)
-    # Every argument is checked before the model is loaded or anything is computed.
+    # Every argument and every output is checked before the model is loaded or anything is
+    # computed: a mistake costs seconds, not a forward.
     if not 0 <= args.confidence_percentile < 100:
-        parser.error(
+        raise PredictInputError(
             f"--confidence-percentile must be in [0, 100), got {args.confidence_percentile}"
         )
     if args.voxel_size is not None and not args.voxel_size > 0:
-        parser.error(f"--voxel-size must be > 0, got {args.voxel_size}")
-    if args.out.exists() and not args.out.is_dir():
-        parser.error(f"--out {args.out} exists and is not a folder")
+        raise PredictInputError(f"--voxel-size must be > 0, got {args.voxel_size}")
     if args.max_views is not None and args.max_views < 2:
-        parser.error(f"--max-views must be >= 2, got {args.max_views}")
+        raise PredictInputError(f"--max-views must be >= 2, got {args.max_views}")
+    check_writable(args.out, "--out")
+    if args.colmap_out is not None:
+        check_writable(args.colmap_out, "--colmap-out")
+    chosen = choose_images(args.cameras, args.images, out=args.out)
+    inputs = input_files(args.cameras, args.images, [path for _, path, _ in chosen])
+    check_no_overwrite(prediction_files([name for name, _, _ in chosen], args.out), inputs)
+    if args.colmap_out is not None:
+        check_no_overwrite([args.colmap_out / f for f in COLMAP_FILES], inputs, "--colmap-out")
 
     from mvdepth.runs import load_model, model_file
 
     try:
         weights = model_file(args.model)
         model, cfg, step = load_model(weights, args.overrides)
-        width, warning = input_width(cfg, args.width)
-        views = load_posed_views(args.cameras, args.images)
-    except (CameraFormatError, PredictInputError, FileNotFoundError, ValueError) as error:
-        raise SystemExit(f"mvdepth-predict: {error}") from None
+    except (FileNotFoundError, ValueError) as error:
+        # The run loader names the file in plain FileNotFoundError / ValueError (a missing run,
+        # weights of another model): the user's files, not a bug.
+        if isinstance(error, UserError) or getattr(error, "errno", None):
+            raise
+        raise PredictInputError(" ".join(str(error).split())) from error
+    width, warning = input_width(cfg, args.width)
+    views = read_views(chosen, args.cameras)
     for message in (warning, aspect_warning(cfg, views)):
         if message:
             print(f"mvdepth-predict: warning: {message}", file=sys.stderr)
-    try:
-        check = check_colmap_cameras(args.cameras, views)
-    except CameraFormatError as error:
-        raise SystemExit(f"mvdepth-predict: {error}") from None
+    check = check_colmap_cameras(args.cameras, views)
     if check is not None:
         if not check.ok and not args.skip_camera_check:
-            raise SystemExit(
-                f"mvdepth-predict: {args.cameras}: {check.problem()}. Fix the model, or "
-                "--skip-camera-check to predict anyway"
+            raise PredictInputError(
+                f"{args.cameras}: {check.problem()}. Fix the model, or --skip-camera-check to "
+                "predict anyway"
             )
         print(
             f"cameras vs {check.count:,} COLMAP observations: {check.in_front:.0%} in front, "
@@ -126,18 +160,15 @@ def main(argv: list[str] | None = None) -> None:
         f"{len(views)} views from {args.images} with cameras {args.cameras}, width {width}, "
         f"at most {max_views} per forward"
     )
-    try:
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
-            prediction = predict_depth(
-                model, views, width=width, centres=cfg.data.centres, max_views=max_views,
-                device=device,
-            )  # fmt: skip
-        paths = write_prediction(
-            prediction, args.out, confidence_percentile=args.confidence_percentile,
-            voxel_size=args.voxel_size,
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
+        prediction = predict_depth(
+            model, views, width=width, centres=cfg.data.centres, max_views=max_views,
+            device=device,
         )  # fmt: skip
-    except (PredictInputError, EmptyCloudError) as error:
-        raise SystemExit(f"mvdepth-predict: {error}") from None
+    paths = write_prediction(
+        prediction, args.out, confidence_percentile=args.confidence_percentile,
+        voxel_size=args.voxel_size,
+    )  # fmt: skip
     cloud_points, cloud_colors = ply_cloud(paths["ply"])
     if args.colmap_out is not None:
         posed = [PosedImage(v.name, v.extrinsics, v.intrinsics, v.image.shape[:2]) for v in views]

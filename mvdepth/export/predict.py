@@ -10,10 +10,29 @@ The model sees the scene as it was trained: all views resized to one shape of wi
 aspect change of a few pixels is absorbed by ``fx != fy``), and the cameras normalised
 (:func:`mvdepth.geometry.normalize_scene`). Its depth is scaled back to the input's units and
 resized to each image's own size bilinearly (z-depth does not change under image resizing).
+
+Outputs (:func:`write_prediction`) all lie under ``out``; a view's files are named by
+:func:`output_stem` (``a.png`` -> ``depth/a.png.npy``, ``depth/a.png.png``,
+``confidence/a.png.npy``, ``sheets/a.png.png``). Before anything is computed the outputs are
+checked (:func:`check_writable`, :func:`output_stems`, :func:`check_no_overwrite`): ``out``
+must be creatable and writable, no two views may share one output, and no output may be an
+input (an image, the list file, a camera file). Every file is written atomically, so a link in
+``out`` is replaced, never written through.
+
+Memory is bounded for large images: the depth and confidence ``.npy`` and the colourised
+depth stay at the image's full resolution, but the contact sheets are drawn from a copy of at
+most :data:`SHEET_SIDE` pixels a side and the cloud is unprojected from a regular subsample of
+at most :data:`CLOUD_POINTS_PER_VIEW` pixels per view. Two 8000x6000 views with a tiny model
+peak at 2.6 GB (19 GB before these bounds), of which ~0.9 GB is torch and the model and ~1 GB
+the images and their full-size maps (what :class:`Prediction` holds: 7 bytes a pixel a view).
 """
 
 from __future__ import annotations
 
+import math
+import re
+import tempfile
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +45,7 @@ from tqdm.auto import tqdm
 
 from mvdepth.data.index import BadSample
 from mvdepth.data.readers import read_rgb
-from mvdepth.data.transforms import View, resize, target_shape
+from mvdepth.data.transforms import target_shape
 from mvdepth.errors import UserError
 from mvdepth.export.cameras import (
     CameraCheck,
@@ -36,28 +55,148 @@ from mvdepth.export.cameras import (
     read_colmap_observations,
 )
 from mvdepth.export.pointcloud import (
+    PointCloud,
     cloud_from_depth,
     export_cloud,
     filter_confidence,
     merge_clouds,
 )
-from mvdepth.geometry import PATCH_SIZE, normalize_scene
+from mvdepth.geometry import PATCH_SIZE, normalize_scene, resize_intrinsics
+from mvdepth.utils.io import atomic_path, write_bytes_atomic
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 WIDTH_TOLERANCE = 2.0
 """How far (a factor either way) the input width may be from the training width before
 :func:`input_width` warns: a model predicts depth well only near the scale it learnt."""
 
+VIEW_FOLDERS = ("depth", "confidence", "sheets")
+"""The folders of ``out`` that hold one file per view (named by :func:`output_stem`)."""
+CLOUD_FILES = ("cloud.ply", "cloud.glb", "cloud_preview.png")
+RECORD_FILE = "prediction.json"
+"""What ``mvdepth-predict`` used (written last); a folder holding one is a prediction's output,
+never read as input images (:func:`list_images`)."""
+
+CLOUD_POINTS_PER_VIEW = 1_000_000
+"""The most points a view adds to the fused cloud: a larger view is unprojected from a regular
+grid of every ``k``-th pixel in both directions (the smallest ``k`` that fits). A 518x392 view
+keeps all its pixels, 1920x1080 every 2nd, 8000x6000 every 7th (980k points)."""
+SHEET_SIDE = 1024
+"""Contact sheets are drawn from a copy of at most this many pixels a side (a sheet panel is
+~320 pixels wide): matplotlib takes gigabytes for a full-size 8000x6000 panel."""
+_COLOR_SAMPLE = 1_000_000  # pixels the colourised depth's percentiles are taken from
+
 
 class PredictInputError(UserError, ValueError):
-    """Images and cameras do not fit together."""
+    """Images and cameras do not fit together, or the outputs cannot be written safely."""
 
 
 def output_stem(name: str) -> Path:
     """Where a view's outputs go, relative to ``--out`` and without a suffix: view ``name``'s
     depth is ``<out>/depth/<output_stem(name)>.npy`` (the one home of this mapping; the viewer
-    reads predictions back through it)."""
-    return Path(name).with_suffix("")
+    reads predictions back through it).
+
+    Always a relative path inside ``out``: anchors and drives are stripped and ``.``/``..``
+    components dropped, the rest of the structure kept (``/home/me/x/a.png`` -> ``home/me/x/
+    a.png``, ``../../a.png`` -> ``a.png``, ``C:\\x\\a.png`` -> ``x/a.png``; both ``/`` and
+    ``\\`` separate). The extension stays in the stem, so ``a.png`` and ``a.jpg`` differ:
+    ``a.png`` writes ``depth/a.png.npy``. Distinct names may still meet (``a.png`` and
+    ``./a.png``): :func:`output_stems` refuses those. Raises :class:`PredictInputError` for a
+    name with no file name left (``..``) or with a NUL byte.
+    """
+    if "\x00" in name:
+        raise PredictInputError(f"image name {name!r} contains a NUL byte")
+    parts = [part for part in re.split(r"[\\/]+", name) if part not in ("", ".", "..")]
+    if parts and re.fullmatch(r"[A-Za-z]:", parts[0]):  # a Windows drive: C:\ or C:/
+        parts = parts[1:]
+    if not parts:
+        raise PredictInputError(f"image name {name!r} has no file name to write outputs under")
+    return Path(*parts)
+
+
+def output_stems(names: Iterable[str]) -> dict[str, Path]:
+    """:func:`output_stem` of each view name; raises :class:`PredictInputError` naming both
+    names when two views would write the same outputs (one would silently replace the other),
+    or when a file name is too long for the file system."""
+    stems: dict[str, Path] = {}
+    owner: dict[Path, str] = {}
+    for name in names:
+        stem = output_stem(name)
+        if stem in owner:
+            raise PredictInputError(
+                f"images {owner[stem]!r} and {name!r} would write the same outputs "
+                f"(depth/{stem}.npy): rename one, or list only one of them"
+            )
+        if len(stem.name.encode()) + len(".npy") > 255:
+            raise PredictInputError(f"image name {name!r} is too long for an output file name")
+        owner[stem], stems[name] = name, stem
+    return stems
+
+
+def prediction_files(names: Iterable[str], out: str | Path, *, sheets: bool = True) -> list[Path]:
+    """Every file :func:`write_prediction` and ``mvdepth-predict`` write under ``out`` for the
+    views ``names`` (duplicates refused by :func:`output_stems`)."""
+    out = Path(out)
+    files = [out / name for name in (*CLOUD_FILES, RECORD_FILE)]
+    for stem in output_stems(names).values():
+        files += [out / "depth" / f"{stem}.npy", out / "depth" / f"{stem}.png"]
+        files.append(out / "confidence" / f"{stem}.npy")
+        if sheets:
+            files.append(out / "sheets" / f"{stem}.png")
+    return files
+
+
+def _identities(path: Path) -> list[tuple]:
+    """What makes two paths one file: the resolved path (links, ``..``) and, for an existing
+    file, its device and inode (a hard link)."""
+    keys: list[tuple] = [("path", str(path.resolve()))]
+    try:
+        info = path.stat()
+    except OSError:
+        return keys
+    return [*keys, ("inode", info.st_dev, info.st_ino)]
+
+
+def check_no_overwrite(
+    outputs: Iterable[str | Path], inputs: Iterable[str | Path], what: str = "--out"
+) -> None:
+    """Raises :class:`PredictInputError` naming both (and the option ``what`` to change) when
+    an output file would be an input file: the same resolved path (links, ``..``), or the same
+    file through a hard link."""
+    known: dict[tuple, Path] = {}
+    for path in inputs:
+        for key in _identities(Path(path)):
+            known.setdefault(key, Path(path))
+    for path in outputs:
+        for key in _identities(Path(path)):
+            if key in known:
+                raise PredictInputError(
+                    f"output {path} would overwrite the input {known[key]}: choose another {what}"
+                )
+
+
+def check_writable(folder: str | Path, what: str = "--out") -> None:
+    """Raises :class:`PredictInputError` naming ``what`` when the output folder ``folder``
+    cannot be created or written: it or a folder above it is a file, or no file can be made in
+    it (or in its nearest existing parent, or in its existing :data:`VIEW_FOLDERS`). Creates
+    nothing: the probe file is removed at once."""
+    folder = Path(folder)
+    existing = folder.absolute()
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        where = "exists and is not a folder" if existing == folder.absolute() else (
+            f"cannot be created: {existing} is a file"
+        )  # fmt: skip
+        raise PredictInputError(f"{what} {folder} {where}")
+    probes = [existing, *(folder / sub for sub in VIEW_FOLDERS if (folder / sub).is_dir())]
+    for probe in probes:
+        try:
+            with tempfile.TemporaryFile(dir=probe, prefix=".mvdepth-write-check-"):
+                pass
+        except OSError as error:
+            raise PredictInputError(
+                f"{what} {folder}: cannot write in {probe} ({error.strerror})"
+            ) from None
 
 
 def input_width(cfg, width: int | None = None) -> tuple[int, str | None]:
@@ -94,23 +233,27 @@ def aspect_warning(cfg, views: list[PosedView]) -> str | None:
 
 @dataclass
 class PosedView:
-    """An image ``(H, W, 3)`` uint8 RGB with its camera (see :class:`PosedImage`)."""
+    """An image ``(H, W, 3)`` uint8 RGB with its camera (see :class:`PosedImage`) and the file
+    it was read from (``None`` when it was not read from a file)."""
 
     name: str
     image: np.ndarray
     extrinsics: np.ndarray
     intrinsics: np.ndarray
+    path: Path | None = None
 
 
-def load_posed_views(cameras: str | Path, images: str | Path) -> list[PosedView]:
-    """Pair each chosen image with its camera from ``cameras``.
+def list_images(images: str | Path, *, out: str | Path | None = None) -> dict[str, Path]:
+    """The chosen image files by name (as the camera file names them), sorted.
 
-    ``images`` is a folder (every image file under it is used) or a list file (one image name
-    per line as the camera file names it, relative to the list file's folder; ``#`` comments
-    and blank lines skipped). The camera file may describe more images than are chosen (a few
-    photos of a large COLMAP model): those are left out. Raises :class:`PredictInputError`
-    naming the files for a chosen image without a camera, a listed image that is missing, or an
-    image whose size is not its camera's.
+    ``images`` is a folder (every image file under it, named by its path relative to the
+    folder) or a list file (one image name per line as the camera file names it, relative to
+    the list file's folder or absolute; ``#`` comments and blank lines skipped). In a folder,
+    prediction outputs are never inputs: with ``out`` (the folder the outputs will go to)
+    inside ``images`` every file under ``out`` is left out, and with ``images`` inside ``out``
+    (or equal) the outputs :func:`write_prediction` writes there; so are those of any earlier
+    prediction in it (a folder holding a :data:`RECORD_FILE`, ``images`` too). Raises
+    :class:`PredictInputError` for a listed image that is missing or not a file.
     """
     images = Path(images)
     if images.is_file():
@@ -126,14 +269,40 @@ def load_posed_views(cameras: str | Path, images: str | Path) -> list[PosedView]
             raise PredictInputError(
                 f"{len(absent)} image(s) listed in {images} are not under {root}: {absent[:5]}"
             )
-    elif images.is_dir():
-        files = {
-            f.relative_to(images).as_posix(): f
-            for f in sorted(images.rglob("*"))
-            if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file()
-        }
-    else:
-        raise PredictInputError(f"images {images} is neither a folder nor a list file")
+        return dict(sorted(files.items()))
+    if not images.is_dir():
+        raise PredictInputError(f"--images {images} is neither a folder nor a list file")
+    found = sorted(f for f in images.rglob("*") if f.is_file())
+    base = images.resolve()
+    skipped_trees: list[Path] = []  # everything under these is left out
+    output_roots = [base / f.parent.relative_to(images) for f in found if f.name == RECORD_FILE]
+    if out is not None:
+        resolved_out = Path(out).resolve()
+        if resolved_out != base and resolved_out.is_relative_to(base):
+            skipped_trees.append(resolved_out)
+        elif base.is_relative_to(resolved_out):
+            output_roots.append(resolved_out)
+    skipped_trees += [root / folder for root in output_roots for folder in VIEW_FOLDERS]
+    skipped_files = {root / CLOUD_FILES[2] for root in output_roots}
+    files = {}
+    for f in found:
+        if f.suffix.lower() not in IMAGE_SUFFIXES:
+            continue
+        where = base / f.relative_to(images)  # lexical: cheap, and as the user sees the tree
+        if where in skipped_files or any(where.is_relative_to(tree) for tree in skipped_trees):
+            continue
+        files[f.relative_to(images).as_posix()] = f
+    return files
+
+
+def choose_images(
+    cameras: str | Path, images: str | Path, *, out: str | Path | None = None
+) -> list[tuple[str, Path, PosedImage]]:
+    """``(name, file, camera)`` of each chosen image (:func:`list_images`), sorted by name,
+    without decoding any. The camera file may describe more images than are chosen (a few
+    photos of a large COLMAP model): those are left out. Raises :class:`PredictInputError`
+    naming the files for a chosen image without a camera, or for no image at all."""
+    files = list_images(images, out=out)
     posed = {p.name: p for p in read_cameras(cameras)}
     without_camera = sorted(set(files) - set(posed))
     if without_camera:
@@ -141,25 +310,54 @@ def load_posed_views(cameras: str | Path, images: str | Path) -> list[PosedView]
             f"{len(without_camera)} image(s) in {images} have no camera in {cameras}: "
             f"{without_camera[:5]}"
         )
+    if not files:
+        raise PredictInputError(f"no images found in {images}")
+    return [(name, path, posed[name]) for name, path in files.items()]
+
+
+def read_views(chosen: list[tuple[str, Path, PosedImage]], cameras: str | Path) -> list[PosedView]:
+    """Decode the images of :func:`choose_images`; raises :class:`PredictInputError` naming
+    the file for an unreadable, truncated, corrupt, oversized or 16-bit image, or one whose
+    size is not its camera's (in ``cameras``)."""
     views = []
-    for name in sorted(files):
-        camera: PosedImage = posed[name]
+    for name, path, camera in chosen:
         try:
-            image = read_rgb(files[name])
-        except BadSample as error:  # unreadable, truncated, 16-bit: named, not a traceback
+            image = read_rgb(path)
+        except BadSample as error:  # named, not a traceback
             raise PredictInputError(str(error)) from None
         if image.shape[:2] != tuple(camera.size):
             raise PredictInputError(
-                f"{files[name]} is {image.shape[1]}x{image.shape[0]} but its camera in {cameras} "
+                f"{path} is {image.shape[1]}x{image.shape[0]} but its camera in {cameras} "
                 f"is for {camera.size[1]}x{camera.size[0]}"
             )
-        # Writable copies: the readers hand out read-only arrays.
+        # Writable copies of the camera: callers may edit a view's pose.
         views.append(
-            PosedView(name, image, np.array(camera.extrinsics), np.array(camera.intrinsics))
+            PosedView(name, image, np.array(camera.extrinsics), np.array(camera.intrinsics), path)
         )
-    if not views:
-        raise PredictInputError(f"no images found in {images}")
     return views
+
+
+def load_posed_views(
+    cameras: str | Path, images: str | Path, *, out: str | Path | None = None
+) -> list[PosedView]:
+    """Pair each chosen image with its camera from ``cameras`` and decode it: the files of
+    :func:`list_images` (``out``: the output folder, whose files are not inputs), checked by
+    :func:`choose_images` and read by :func:`read_views` (which name what is wrong)."""
+    return read_views(choose_images(cameras, images, out=out), cameras)
+
+
+def input_files(cameras: str | Path, images: str | Path, views: Iterable[Path]) -> list[Path]:
+    """Every file a prediction reads: the image files ``views``, the list file when
+    ``images`` is one, and the camera file (every file of a COLMAP model folder)."""
+    cameras, images = Path(cameras), Path(images)
+    files = list(views)
+    if images.is_file():
+        files.append(images)
+    if cameras.is_dir():
+        files += [f for f in sorted(cameras.iterdir()) if f.is_file()]
+    else:
+        files.append(cameras)
+    return files
 
 
 def check_colmap_cameras(cameras: str | Path, views: list[PosedView]) -> CameraCheck | None:
@@ -263,15 +461,25 @@ def predict_depth(
     return Prediction([v.name for v in views], depths, confidences, views)
 
 
+def _resized_input(view: PosedView, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """``(image (h, w, 3) uint8, intrinsics (3, 3))`` of a view at the model's ``size``, as
+    :func:`mvdepth.data.transforms.resize` makes them in training (area when shrinking, cubic
+    when growing, exact K), without its full-size dummy depth map."""
+    height, width = view.image.shape[:2]
+    shrinking = size[0] * size[1] < height * width
+    image = cv2.resize(
+        view.image, size[::-1], interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_CUBIC
+    )
+    intrinsics = resize_intrinsics(torch.from_numpy(view.intrinsics), (height, width), size)
+    return image, intrinsics.numpy()
+
+
 def _predict_group(model, views: list[PosedView], size, centres: str, device):
     """``(depth, confidence)`` ``(S, h, w)`` of one forward, depth in the input's units."""
-    resized = [
-        resize(View(v.image, np.zeros(v.image.shape[:2], np.float32), v.intrinsics), size)
-        for v in views
-    ]
-    images = torch.from_numpy(np.stack([r.image for r in resized])).permute(0, 3, 1, 2)
+    resized = [_resized_input(v, size) for v in views]
+    images = torch.from_numpy(np.stack([image for image, _ in resized])).permute(0, 3, 1, 2)
     images = images.float().div(255)[None].to(device)
-    intrinsics = torch.from_numpy(np.stack([r.intrinsics for r in resized]))
+    intrinsics = torch.from_numpy(np.stack([k for _, k in resized]))
     extrinsics = torch.from_numpy(np.stack([v.extrinsics for v in views]))
     try:
         normalized = normalize_scene(extrinsics, centres=centres)
@@ -290,18 +498,35 @@ def _predict_group(model, views: list[PosedView], size, centres: str, device):
 def _resize_map(values: Tensor, shape: tuple[int, int]) -> np.ndarray:
     """Bilinear, pixel centres aligned as in :func:`mvdepth.geometry.resize_intrinsics`."""
     resized = F.interpolate(values[None, None], size=shape, mode="bilinear", align_corners=False)
-    return resized[0, 0].cpu().numpy().astype(np.float32)
+    return resized[0, 0].float().cpu().numpy()  # no further copy: 192 MB at 8000x6000
+
+
+def _stride(shape: tuple[int, int], most: int) -> int:
+    """The smallest ``k`` for which every ``k``-th pixel in both directions of an image of
+    ``shape`` is at most ``most`` pixels."""
+    height, width = shape
+    k = max(1, math.ceil(math.sqrt(height * width / most)))
+    while math.ceil(height / k) * math.ceil(width / k) > most:
+        k += 1
+    return k
 
 
 def colorize_depth(depth: np.ndarray) -> np.ndarray:
-    """``(H, W, 3)`` uint8 RGB: inverse depth between its 2nd and 98th percentile, turbo."""
+    """``(H, W, 3)`` uint8 RGB of ``depth (H, W)``: inverse depth between its 2nd and 98th
+    percentile (of a regular subsample of at most 1M pixels for a large map), turbo; invalid
+    (non-finite or non-positive) depth is black. Works in place: ~10 bytes per pixel."""
     valid = np.isfinite(depth) & (depth > 0)
-    inverse = np.zeros_like(depth)
-    inverse[valid] = 1.0 / depth[valid]
+    inverse = np.zeros(depth.shape, np.float32)
+    np.divide(1.0, depth, out=inverse, where=valid)
     if valid.any():
-        low, high = np.percentile(inverse[valid], [2, 98])
-        inverse = np.clip((inverse - low) / max(high - low, 1e-12), 0, 1)
-    colored = cv2.applyColorMap((inverse * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+        k = _stride(depth.shape, _COLOR_SAMPLE)
+        sample = inverse[::k, ::k][valid[::k, ::k]]
+        low, high = np.percentile(sample if sample.size else inverse[valid], [2, 98])
+        inverse -= low
+        inverse *= 255 / max(high - low, 1e-12)
+        np.clip(inverse, 0, 255, out=inverse)
+    colored = cv2.applyColorMap(inverse.astype(np.uint8), cv2.COLORMAP_TURBO)
+    del inverse
     colored[~valid] = 0
     return colored[..., ::-1]
 
@@ -314,14 +539,23 @@ def contact_sheet(
     target: np.ndarray | None = None,
     units: str = "camera units",
     title: str = "",
+    max_side: int = SHEET_SIDE,
 ) -> Path:
     """One view at a glance, a PNG: the image | the depth with a colour bar in ``units`` |
     the confidence | and, with a ``target`` depth, the absolute error where the target is
     valid (same colour scale as the depth's units). Arrays are ``(H, W)`` (image ``(H, W, 3)``
-    uint8); non-finite or non-positive depth is blank."""
+    uint8); non-finite or non-positive depth is blank. Maps larger than ``max_side`` pixels a
+    side are drawn from every ``k``-th pixel (the image area-averaged to that size): the sheet
+    is a few hundred pixels wide either way."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    k = math.ceil(max(depth.shape) / max_side)
+    if k > 1:
+        depth = depth[::k, ::k]
+        confidence = None if confidence is None else confidence[::k, ::k]
+        target = None if target is None else target[::k, ::k]
+        image = cv2.resize(image, depth.shape[::-1], interpolation=cv2.INTER_AREA)
     valid = np.isfinite(depth) & (depth > 0)
     panels = [("image", image, None, None)]
     shown = np.where(valid, depth, np.nan)
@@ -350,8 +584,8 @@ def contact_sheet(
     if title:
         fig.suptitle(title, fontsize=10)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        fig.savefig(f, dpi=100, format="png")
     return path
 
 
@@ -362,41 +596,44 @@ def write_prediction(
     confidence_percentile: float | None = 30.0,
     voxel_size: float | None = None,
     sheets: bool = True,
+    max_points_per_view: int | None = CLOUD_POINTS_PER_VIEW,
 ) -> dict[str, Path]:
-    """``out/depth/<name>.npy`` (float32, input units) and ``.png`` (colourised),
-    ``out/confidence/<name>.npy``, ``out/sheets/<name>.png`` (:func:`contact_sheet`, unless
-    ``sheets`` is false), and ``out/cloud.{ply,glb}`` + ``out/cloud_preview.png`` (points below
-    the ``confidence_percentile`` of their confidences dropped)."""
+    """``out/depth/<stem>.npy`` (float32, input units, full resolution) and ``.png``
+    (colourised, :func:`colorize_depth`), ``out/confidence/<stem>.npy``,
+    ``out/sheets/<stem>.png`` (:func:`contact_sheet`, unless ``sheets`` is false), with
+    ``<stem>`` the view's :func:`output_stem`, and ``out/cloud.{ply,glb}`` +
+    ``out/cloud_preview.png`` (each view unprojected from at most ``max_points_per_view``
+    pixels, a regular grid; ``None``: all; then points below the ``confidence_percentile`` of
+    their confidences dropped). Returns the cloud's files.
+
+    Refuses (:class:`PredictInputError`, before writing anything) two views with one output
+    (:func:`output_stems`) and an output that is a view's own image file
+    (:func:`check_no_overwrite`). Every file is written atomically.
+    """
     out = Path(out)
-    for name, depth, confidence in tqdm(
-        list(zip(prediction.names, prediction.depth, prediction.confidence, strict=True)),
-        desc="writing",
-        unit="view",
-        disable=len(prediction.names) < 8,
-    ):
-        stem = output_stem(name)
-        for folder, array in (("depth", depth), ("confidence", confidence)):
-            path = out / folder / f"{stem}.npy"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            np.save(path, array)
-        cv2.imwrite(str(out / "depth" / f"{stem}.png"), colorize_depth(depth)[..., ::-1])
-        if sheets:
-            view = prediction.views[prediction.names.index(name)]
-            contact_sheet(out / "sheets" / f"{stem}.png", view.image, depth, confidence, title=name)
+    stems = output_stems(prediction.names)
+    check_no_overwrite(
+        prediction_files(prediction.names, out, sheets=sheets),
+        [v.path for v in prediction.views if v.path is not None],
+    )
     views = prediction.views
     clouds = []
-    # Views may differ in size: unproject each at its own resolution, then merge.
-    for view, depth, confidence in zip(views, prediction.depth, prediction.confidence, strict=True):
-        image = torch.from_numpy(view.image).permute(2, 0, 1).float().div(255)
-        clouds.append(
-            cloud_from_depth(
-                torch.from_numpy(depth)[None],
-                torch.from_numpy(view.extrinsics)[None],
-                torch.from_numpy(view.intrinsics)[None],
-                image[None],
-                confidence=torch.from_numpy(confidence)[None],
-            )  # fmt: skip
-        )
+    for name, view, depth, confidence in tqdm(
+        list(zip(prediction.names, views, prediction.depth, prediction.confidence, strict=True)),
+        desc="writing",
+        unit="view",
+        disable=len(views) < 8,
+    ):
+        stem = stems[name]
+        for folder, array in (("depth", depth), ("confidence", confidence)):
+            with atomic_path(out / folder / f"{stem}.npy") as tmp, open(tmp, "wb") as f:
+                np.save(f, array)
+        _write_png(out / "depth" / f"{stem}.png", colorize_depth(depth)[..., ::-1])
+        if sheets:
+            sheet = out / "sheets" / f"{stem}.png"
+            contact_sheet(sheet, view.image, depth, confidence, title=name)
+        # Views may differ in size: unproject each at its own resolution, then merge.
+        clouds.append(_view_cloud(view, depth, confidence, max_points_per_view))
     cloud = merge_clouds(clouds)
     if confidence_percentile is not None:
         cloud = filter_confidence(cloud, confidence_percentile)
@@ -405,6 +642,33 @@ def write_prediction(
         intrinsics=torch.from_numpy(np.stack([v.intrinsics for v in views])),
         image_sizes=[v.image.shape[:2] for v in views], voxel_size=voxel_size,
     )  # fmt: skip
+
+
+def _write_png(path: Path, bgr: np.ndarray) -> Path:
+    """``bgr (H, W, 3)`` uint8 as a PNG at ``path``, atomically."""
+    ok, data = cv2.imencode(".png", bgr)
+    if not ok:
+        raise RuntimeError(f"could not encode {path}")
+    return write_bytes_atomic(path, data.tobytes())
+
+
+def _view_cloud(
+    view: PosedView, depth: np.ndarray, confidence: np.ndarray, most: int | None
+) -> PointCloud:
+    """The cloud of one view from every ``k``-th pixel in both directions (``k``: the smallest
+    that keeps at most ``most`` pixels, :func:`_stride`); the intrinsics are those of that
+    grid (pixel ``(i, j)`` of it is pixel ``(k i, k j)`` of the view)."""
+    k = 1 if most is None else _stride(depth.shape, most)
+    intrinsics = view.intrinsics.copy()
+    intrinsics[:2] /= k
+    image = torch.from_numpy(np.ascontiguousarray(view.image[::k, ::k]))
+    return cloud_from_depth(
+        torch.from_numpy(np.ascontiguousarray(depth[::k, ::k]))[None],
+        torch.from_numpy(view.extrinsics)[None],
+        torch.from_numpy(intrinsics)[None],
+        image.permute(2, 0, 1).float().div(255)[None],
+        confidence=torch.from_numpy(np.ascontiguousarray(confidence[::k, ::k]))[None],
+    )
 
 
 def prediction_record(
