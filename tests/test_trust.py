@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import test_export
 import torch
-from helpers import tiny_config, train_command
+from helpers import copy_run, tiny_config, train_command
 
 from mvdepth.runs import (
     CorruptCheckpointError,
@@ -30,6 +31,8 @@ from mvdepth.train.stop import STOPPED_STATUS, StopSignals
 from mvdepth.train.trainer import Trainer
 from mvdepth.utils.io import read_jsonl
 
+posed_scene = test_export.posed_scene  # 3 posed views with a COLMAP model
+
 
 class Payload:
     """What an attacker pickles into a ``.pt``: unpickling it writes ``marker``."""
@@ -39,21 +42,6 @@ class Payload:
 
     def __reduce__(self):
         return (exec, (f"open({str(self.marker)!r}, 'w').write('ran')",))
-
-
-@pytest.fixture(scope="module")
-def finished_run(tmp_path_factory) -> Path:
-    """A finished tiny run: checkpoints at steps 1 and 2, and model.safetensors."""
-    run_dir = tmp_path_factory.mktemp("run")
-    Trainer(tiny_config(run_dir, "train.steps=2", "train.save_every=1", "train.val_every=2")).run()
-    return run_dir
-
-
-def copy_run(run: Path, to: Path) -> Path:
-    import shutil
-
-    shutil.copytree(run, to)
-    return to
 
 
 def plant_payload(run: Path, marker: Path) -> Path:
@@ -99,7 +87,7 @@ def test_a_checkpoint_of_an_older_version_resumes(finished_run, tmp_path):
     assert np.array_equal(np.random.get_state()[1], legacy_numpy[1])  # noqa: NPY002
 
 
-def test_a_payload_checkpoint_never_runs(finished_run, tmp_path, capsys):
+def test_a_payload_checkpoint_never_runs(finished_run, posed_scene, tmp_path, capsys):
     """A planted checkpoint whose unpickling would run code: train (resume), eval, predict and
     view refuse it, naming the file, and the code never runs."""
     from mvdepth.eval import cli as eval_cli
@@ -114,12 +102,16 @@ def test_a_payload_checkpoint_never_runs(finished_run, tmp_path, capsys):
     with pytest.raises(UnsafeCheckpointError, match=re.escape(str(payload))):
         Trainer(tiny_config(run, "train.steps=4", "train.save_every=1", "train.val_every=4"))
     assert not (run / ".lock").read_text()  # the refusal released the run
+    # model.safetensors is evaluated; the newest checkpoint, read for its training mean depth
+    # (the baseline row) and to compare weights, is refused with a warning naming it.
+    with pytest.warns(UserWarning, match=re.escape(str(payload)) + ": refused"):
+        eval_cli.main([str(run / "model.safetensors"), "--out", str(tmp_path / "eval2")])
+    assert not marker.exists()
     commands = [
         (eval_cli.main, [str(run), "--out", str(tmp_path / "eval")]),
-        # model.safetensors' table row reads the newest checkpoint's depth statistics
-        (eval_cli.main, [str(run / "model.safetensors"), "--out", str(tmp_path / "eval2")]),
-        (predict_cli.main, [str(payload), "--images", str(tmp_path), "--cameras",
-                            str(tmp_path / "c.json"), "--out", str(tmp_path / "pred")]),
+        (predict_cli.main, [str(payload), "--images", str(posed_scene[0] / "images"),
+                            "--cameras", str(posed_scene[0] / "sparse"), "--out",
+                            str(tmp_path / "pred")]),
     ]  # fmt: skip
     for main, argv in commands:
         with pytest.raises(SystemExit) as stop:
