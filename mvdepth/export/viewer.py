@@ -5,24 +5,48 @@ view a coloured point cloud and its camera frustum with the image, a confidence-
 slider (predictions), and a checkbox per view. Scenes come from a ``mvdepth-predict`` folder
 (:func:`prediction_scene`), a run's validation sample (:func:`run_sample_scenes`, prediction and
 ground truth) or a dataset sample (:func:`dataset_scene`). Coordinates are the scene's own world
-frame (OpenCV axes, so "up" is -y); nothing is sent anywhere but to the browser that connects.
+frame (OpenCV axes, so "up" is -y); nothing is sent anywhere but to the browser that connects
+(viser's share button, which would open a public tunnel, is removed).
+
+Who may connect: :mod:`mvdepth.export.viewer_access` (only this machine's own page; a foreign
+``Host`` or WebSocket ``Origin`` is refused). Reading a prediction never runs code from a file
+(``.npy`` without pickles, ``prediction.json`` as JSON).
 """
 
 from __future__ import annotations
 
 import json
+import os
+import socket
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
+from mvdepth.errors import UserError
 from mvdepth.export.pointcloud import cloud_from_depth
+from mvdepth.export.viewer_access import (
+    RequestGuard,
+    ViewerInputError,
+    allowed_host_names,
+    canonical_host,
+    free_port,
+    is_wildcard,
+    listening_ports,
+    no_share_url,
+    viser_serve_guarded,
+)
 from mvdepth.geometry import camera_centers
+from mvdepth.utils.cli import one_line
 
 MAX_POINTS_PER_VIEW = 40_000
 """Points drawn per view at most (a regular subsample of the valid pixels): a browser stays fluid
 with a few hundred thousand points."""
+
+RECORD_KEYS = ("views", "cameras", "images")
+"""What a ``prediction.json`` must hold for the viewer (``mvdepth-predict`` writes more)."""
 
 
 @dataclass
@@ -46,31 +70,121 @@ class Scene:
         if self.confidences is not None:
             sizes.add(len(self.confidences))
         if sizes != {count} or count == 0:
-            raise ValueError(f"scene {self.label!r}: every per-view list needs {count} entries")
+            raise ViewerInputError(
+                f"scene {self.label!r}: every per-view list needs {count} entries"
+            )
+
+
+def read_prediction_record(record_path: Path) -> dict[str, Any]:
+    """``prediction.json`` as a dict with :data:`RECORD_KEYS` checked: ``cameras`` and
+    ``images`` are path strings, ``views`` a non-empty list of image names. Raises
+    :class:`ViewerInputError` naming the file and what is wrong (not JSON, not an object, a key
+    missing or of the wrong type)."""
+    try:
+        record = json.loads(record_path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ViewerInputError(f"{record_path}: not JSON (not UTF-8 text)") from None
+    except json.JSONDecodeError as error:
+        raise ViewerInputError(
+            f"{record_path}: not JSON ({error.msg} at line {error.lineno} column {error.colno})"
+        ) from None
+    if not isinstance(record, dict):
+        raise ViewerInputError(
+            f"{record_path}: a JSON {type(record).__name__}, not the object mvdepth-predict writes"
+        )
+    missing = [key for key in RECORD_KEYS if key not in record]
+    if missing:
+        raise ViewerInputError(
+            f"{record_path}: no {', '.join(map(repr, missing))} key (not written by "
+            "mvdepth-predict?)"
+        )
+    for key in ("cameras", "images"):
+        if not isinstance(record[key], str) or not record[key]:
+            raise ViewerInputError(f"{record_path}: {key!r} must be a path, got {record[key]!r}")
+    views = record["views"]
+    if not isinstance(views, list) or not views:
+        raise ViewerInputError(f"{record_path}: 'views' must be a non-empty list of image names")
+    for name in views:
+        if not isinstance(name, str) or not name:
+            raise ViewerInputError(f"{record_path}: view {name!r} is not an image name")
+    return record
+
+
+def _map_path(folder: Path, kind: str, name: str, record_path: Path) -> Path:
+    """Where view ``name``'s ``kind`` map is (``<folder>/<kind>/<output_stem(name)>.npy``,
+    mvdepth-predict's naming); :class:`ViewerInputError` if that is not inside ``folder/kind``
+    (a view name that climbs out of it is never followed)."""
+    from mvdepth.export.predict import output_stem
+
+    try:
+        stem = output_stem(name)
+    except UserError as error:
+        raise ViewerInputError(f"{record_path}: view {name!r}: {one_line(error)}") from None
+    inside = Path(os.path.normpath(folder / kind))
+    path = Path(os.path.normpath(inside / f"{stem}.npy"))
+    if inside not in path.parents:
+        raise ViewerInputError(f"{record_path}: view {name!r} names a file outside {inside}")
+    return path
+
+
+def _read_map(path: Path, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """A view's ``what`` map (depth, confidence) from ``path``: an ``.npy`` array of numbers of
+    ``shape`` (its image's), never unpickled. Raises :class:`ViewerInputError` naming it."""
+    try:
+        array = np.load(path, allow_pickle=False)  # a .npy is data: never run a pickle
+    except FileNotFoundError:
+        raise ViewerInputError(f"{path}: no such file (the {what} of a view in its folder's "
+                               "prediction.json)") from None  # fmt: skip
+    except (ValueError, OSError, EOFError) as error:
+        raise ViewerInputError(f"{path}: not a .npy array ({one_line(error)})") from None
+    if not isinstance(array, np.ndarray):  # an .npz archive under a .npy name
+        array.close()
+        raise ViewerInputError(f"{path}: an .npz archive, not a .npy array")
+    if array.shape != shape or array.dtype.kind not in "fiu":
+        raise ViewerInputError(
+            f"{path}: a {what} map of shape {array.shape} ({array.dtype}), not numbers of shape "
+            f"{shape} like its image"
+        )
+    return array
 
 
 def prediction_scene(folder: str | Path) -> Scene:
     """The prediction in a ``mvdepth-predict`` output folder (its ``prediction.json`` names
-    the images, the cameras and the views)."""
-    from mvdepth.export.predict import load_posed_views, output_stem
+    the images, the cameras and the views). Raises :class:`ViewerInputError` naming the file for
+    a missing folder or record, a record that is not what mvdepth-predict writes
+    (:func:`read_prediction_record`), cameras or images that cannot be read, or a depth or
+    confidence map that is missing or not an array of its image's size."""
+    from mvdepth.export.predict import load_posed_views
 
     folder = Path(folder)
     record_path = folder / "prediction.json"
+    if not folder.is_dir():
+        raise ViewerInputError(f"{folder}: no such folder (give a mvdepth-predict --out folder)")
     if not record_path.is_file():
-        raise FileNotFoundError(f"{folder}: no prediction.json (is it a mvdepth-predict --out?)")
-    record = json.loads(record_path.read_text())
-    views = {v.name: v for v in load_posed_views(record["cameras"], record["images"])}
+        raise ViewerInputError(f"{folder}: no prediction.json (is it a mvdepth-predict --out?)")
+    record = read_prediction_record(record_path)
+    try:
+        posed = load_posed_views(record["cameras"], record["images"])
+    except (UserError, OSError) as error:
+        raise ViewerInputError(f"{record_path}: its cameras or images: {one_line(error)}") from None
+    views = {v.name: v for v in posed}
     missing = [name for name in record["views"] if name not in views]
     if missing:
-        raise FileNotFoundError(f"{record_path}: views {missing[:3]} are no longer in the images")
+        raise ViewerInputError(f"{record_path}: views {missing[:3]} are no longer in the images")
     names = list(record["views"])
-    stems = [output_stem(name) for name in names]
+
+    def maps(kind: str) -> list[np.ndarray]:
+        return [
+            _read_map(_map_path(folder, kind, n, record_path), views[n].image.shape[:2], kind)
+            for n in names
+        ]
+
     return Scene(
         label="prediction",
         names=names,
         images=[views[n].image for n in names],
-        depths=[np.load(folder / "depth" / f"{s}.npy") for s in stems],
-        confidences=[np.load(folder / "confidence" / f"{s}.npy") for s in stems],
+        depths=maps("depth"),
+        confidences=maps("confidence"),
         extrinsics=np.stack([views[n].extrinsics for n in names]),
         intrinsics=np.stack([views[n].intrinsics for n in names]),
     )
@@ -108,10 +222,12 @@ def run_sample_scenes(run: str | Path, index: int = 0) -> list[Scene]:
     model, cfg, _ = load_model(run)
     val_sets = build_val_sets(cfg, items=index + 1)
     if not val_sets:
-        raise ValueError(f"{run}: its config has no data.val set to take a sample from")
+        raise ViewerInputError(f"{run}: its config has no data.val set to take a sample from")
     label, (dataset, count) = next(iter(val_sets.items()))
-    if index >= count:
-        raise ValueError(f"{run}: validation set {label} has {count} samples, not {index + 1}")
+    if not 0 <= index < count:
+        raise ViewerInputError(
+            f"--index {index}: validation set {label} of {run} has {count} samples"
+        )
     item = dataset[index]
     batch = collate_views([item])
     out = model(batch["images"], batch["extrinsics"], batch["intrinsics"])
@@ -149,10 +265,18 @@ def dataset_scene(
     views: int = 4,
     size: tuple[int, int] = (392, 518),
 ) -> Scene:
-    """The ground truth of one dataset sample."""
+    """The ground truth of one dataset sample. Raises :class:`ViewerInputError` for a dataset
+    that cannot be built from these arguments or an ``index`` past its end."""
     from mvdepth.data import build_dataset
 
-    dataset = build_dataset(name, root, split, num_views=views, image_size=tuple(size))
+    try:
+        dataset = build_dataset(name, root, split, num_views=views, image_size=tuple(size))
+    except ValueError as error:  # build_dataset's own argument checks (name, split): plain
+        if isinstance(error, UserError):  # ValueErrors, not bugs
+            raise
+        raise ViewerInputError(f"--dataset {name}: {error}") from None
+    if not 0 <= index < len(dataset):
+        raise ViewerInputError(f"--index {index}: dataset {name} has {len(dataset)} samples")
     return item_scene(dataset[index])
 
 
@@ -182,7 +306,18 @@ def _view_cloud(scene: Scene, i: int, max_points: int):
 class Viewer:
     """A viser server showing ``scenes`` side by side (each shifted along +x past the previous
     one); bound to ``host`` (loopback by default: nothing is exposed to the network) on
-    ``port`` (the next free one if taken). ``url`` is where to point a browser."""
+    ``port`` (the next free one if taken, :func:`free_port`; ``0``: any). ``url`` is where to
+    point a browser; with ``host`` ``0.0.0.0`` (all interfaces) it is the loopback URL and
+    ``network_url`` the one to give others (this machine's name; its IP address works too).
+
+    Guaranteed: every request is checked by :func:`request_refusal` with
+    :func:`allowed_host_names` of ``host`` before viser sees it (a foreign ``Host`` gets 421, a
+    foreign or missing WebSocket ``Origin`` 403), answers carry :data:`SECURITY_HEADERS`, and
+    viser's share button and share requests are disabled. A port forward must keep the port
+    number (``ssh -L 8080:localhost:8080``): the ``Host`` a browser sends names the port it
+    opened. Raises :class:`ViewerInputError` for no scenes or a host/port it cannot serve on,
+    ``RuntimeError`` if viser started its server in a way this guard does not cover.
+    """
 
     def __init__(
         self,
@@ -193,13 +328,41 @@ class Viewer:
         point_size: float | None = None,
     ):
         import viser
-        import viser.transforms as tf
 
         if not scenes:
-            raise ValueError("the viewer needs at least one scene")
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+            raise ViewerInputError("the viewer needs at least one scene")
+        port = free_port(host, port)
+        names = allowed_host_names(host)
+        with viser_serve_guarded(RequestGuard(names)) as started:
+            self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        if self.server.get_port() not in listening_ports(started):
+            self.server.stop()
+            raise RuntimeError(
+                f"viser {viser.__version__} did not start its server through "
+                "websockets.asyncio.server.serve: mvdepth-view cannot check who connects (it "
+                "is written for viser 1.1.1)"
+            )
+        # The share button would tunnel the scene to share.viser.studio for anyone to see.
+        self.server.request_share_url = no_share_url
+        self.server.gui.configure_theme(show_share_button=False)
+        bound = self.server.get_port()
+        shown = canonical_host(host)
+        if is_wildcard(host):
+            shown = "127.0.0.1"
+        elif ":" in shown:
+            shown = f"[{shown}]"
+        self.url = f"http://{shown}:{bound}"
+        self.network_url = f"http://{socket.gethostname()}:{bound}" if is_wildcard(host) else None
+        try:
+            self._draw(scenes, max_points, point_size)
+        except BaseException:  # not left serving half a scene in a daemon thread
+            self.server.stop()
+            raise
+
+    def _draw(self, scenes: list[Scene], max_points: int, point_size: float | None) -> None:
+        import viser.transforms as tf
+
         self.server.scene.set_up_direction("-y")  # OpenCV world: y points down
-        self.url = f"http://{host}:{self.server.get_port()}"
         self._clouds: dict[tuple[int, int], tuple] = {}
         self._handles: dict[tuple[int, int], list] = {}
         centres = [camera_centers(torch.from_numpy(s.extrinsics)).numpy() for s in scenes]
@@ -277,4 +440,11 @@ class Viewer:
                 box.on_update(toggle)
 
     def close(self) -> None:
+        """Stop the server and its threads."""
         self.server.stop()
+
+    def __enter__(self) -> Viewer:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
