@@ -27,6 +27,7 @@ from mvdepth.data.index import BadSample, SceneIndex
 from mvdepth.data.megasynth import MegaSynthDataset
 from mvdepth.data.synthetic import SyntheticDataset
 from mvdepth.data.wildrgbd import WildRGBDDataset
+from mvdepth.errors import ConfigError
 
 LOADERS: dict[str, type[MultiViewDataset]] = {
     "co3d": CO3DDataset,
@@ -56,10 +57,10 @@ def build_dataset(
         # No files: ``root`` is unused; the split only changes the seed so train and val differ.
         split_seed = {"train": 0, "val": 1, "test": 2}.get(split)
         if split_seed is None:
-            raise ValueError(f"synthetic split must be train, val or test, got {split!r}")
+            raise ConfigError(f"synthetic split must be train, val or test, got {split!r}")
         return SyntheticDataset(num_views, image_size, seed=seed * 3 + split_seed, **options)
     if name not in LOADERS:
-        raise ValueError(f"unknown dataset {name!r}; available: {', '.join(DATASETS)}")
+        raise ConfigError(f"unknown dataset {name!r}; available: {', '.join(DATASETS)}")
     return LOADERS[name](
         root, split, num_views=num_views, image_size=image_size, seed=seed, **options
     )
@@ -83,7 +84,7 @@ def configured_datasets(cfg, names: Sequence[str] | None = None) -> list[tuple[s
         missing = sorted(set(names) - {name for name, _, _ in datasets})
         if missing:
             present = sorted({name for name, _, _ in datasets}) or "none"
-            raise ValueError(f"datasets {missing} are not in the config's data (it has {present})")
+            raise ConfigError(f"datasets {missing} are not in the config's data (it has {present})")
         datasets = [d for d in datasets if d[0] in names]
     return datasets
 

@@ -26,6 +26,7 @@ import numpy as np
 from mvdepth.data.base import Frame, MultiViewDataset
 from mvdepth.data.index import BadSample, SceneEntry, naming
 from mvdepth.data.readers import read_png16, read_rgb_of_size
+from mvdepth.errors import ConfigError
 from mvdepth.geometry.conventions import (
     from_arkit_traj,
     interpolate_poses,
@@ -100,13 +101,13 @@ class ARKitScenesDataset(MultiViewDataset):
         **common,
     ):
         if split not in (*FOLDS, "all"):
-            raise ValueError(
+            raise ConfigError(
                 f"ARKitScenes has folds train (Training) and val (Validation), not {split!r}"
             )
         if layout not in ("auto", "3dod", "raw"):
-            raise ValueError(f"layout must be auto, 3dod or raw, got {layout!r}")
+            raise ConfigError(f"layout must be auto, 3dod or raw, got {layout!r}")
         if stride < 1:
-            raise ValueError(f"stride must be >= 1, got {stride}")
+            raise ConfigError(f"stride must be >= 1, got {stride}")
         self.layout = layout if layout != "auto" else self._detect_layout(Path(root))
         self.image_asset = "lowres_wide" if self.layout == "3dod" else image_asset
         self.upright = upright

@@ -32,7 +32,7 @@ from mvdepth.data.index import (
 )
 from mvdepth.data.sampling import sample_overlap, sample_random, sample_window
 from mvdepth.data.transforms import ColorJitter, View, crop_and_resize, resolve_item_key
-from mvdepth.errors import UserError
+from mvdepth.errors import ConfigError, UserError
 from mvdepth.geometry import normalize_scene
 from mvdepth.geometry.camera import ROTATION_TOLERANCE
 
@@ -70,7 +70,7 @@ def read_split_file(path: str | Path) -> dict:
         scenes = content["scenes"]
         assert all("scene" in s for s in scenes)
     except (OSError, ValueError, KeyError, TypeError, AssertionError) as error:
-        raise ValueError(f"split_file {path} is not a readable split file: {error}") from error
+        raise ConfigError(f"split_file {path} is not a readable split file: {error}") from error
     return content
 
 
@@ -139,11 +139,11 @@ class MultiViewDataset(Dataset):
         if root is None or not Path(root).is_dir():
             raise FileNotFoundError(f"{self.name} root {root!r} is not a directory")
         if split not in ("train", "val", "test", "all"):
-            raise ValueError(f"split must be train, val, test or all, got {split!r}")
+            raise ConfigError(f"split must be train, val, test or all, got {split!r}")
         if sampling not in SAMPLING_MODES:
-            raise ValueError(f"sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+            raise ConfigError(f"sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
         if num_views < 1:
-            raise ValueError(f"num_views must be >= 1, got {num_views}")
+            raise ConfigError(f"num_views must be >= 1, got {num_views}")
         self.root = Path(root)
         self.split = split
         self.num_views = num_views
@@ -168,7 +168,7 @@ class MultiViewDataset(Dataset):
         self.fixed_frames: list[list[str] | None] | None = None
         self.index = self._select_split(index, split_file)
         if len(self.index) == 0:
-            raise ValueError(f"{self.name} {split} split at {self.root} has no usable scene")
+            raise ConfigError(f"{self.name} {split} split at {self.root} has no usable scene")
 
     def _cached_index(self, cache_dir, progress: bool) -> SceneIndex:
         """The cached index when every key's sources are as it was built from; else one that
