@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mvdepth.errors import UserError
+from mvdepth.errors import ConfigError, UserError
 from mvdepth.export.pointcloud import cloud_from_depth
 from mvdepth.export.viewer_access import (
     RequestGuard,
@@ -271,9 +271,7 @@ def dataset_scene(
 
     try:
         dataset = build_dataset(name, root, split, num_views=views, image_size=tuple(size))
-    except ValueError as error:  # build_dataset's own argument checks (name, split): plain
-        if isinstance(error, UserError):  # ValueErrors, not bugs
-            raise
+    except ConfigError as error:  # build_dataset's own checks (name, split, root): say which
         raise ViewerInputError(f"--dataset {name}: {error}") from None
     if not 0 <= index < len(dataset):
         raise ViewerInputError(f"--index {index}: dataset {name} has {len(dataset)} samples")
