@@ -242,6 +242,7 @@ def test_a_fresh_start_logs_each_step_once(tmp_path):
 
 
 def test_stop_signals_set_a_flag_then_act_as_usual():
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
     with StopSignals() as signals:
         os.kill(os.getpid(), signal.SIGINT)
         time.sleep(0.05)
@@ -250,6 +251,7 @@ def test_stop_signals_set_a_flag_then_act_as_usual():
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.05)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    signal.signal(signal.SIGINT, before)
 
 
 def test_data_workers_leave_the_stop_to_the_main_process():
