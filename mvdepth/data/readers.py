@@ -63,12 +63,7 @@ _EXTRANEOUS = re.compile(r"Corrupt JPEG data: (\d+) extraneous bytes before mark
 def _read_regular(path: str | Path, what: str) -> bytes:
     """The bytes of ``path``, refusing anything but a regular file before opening it (a FIFO
     would block forever) and again on the opened descriptor (the path may change between)."""
-    try:
-        mode = os.stat(path).st_mode
-    except OSError as error:
-        raise BadSample(f"unreadable {what} {path}: {error.strerror}") from None
-    if not stat.S_ISREG(mode):
-        raise BadSample(f"{what} {path} is not a regular file ({_file_kind(mode)})")
+    _check_regular(path, what)
     try:
         # O_NONBLOCK: should a FIFO replace the file after the check, opening it does not block.
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
