@@ -571,7 +571,7 @@ def test_a_corrupt_newest_checkpoint_is_named_and_skipped(tmp_path):
     (tmp_path / "model.safetensors").unlink()  # as if killed before the end
     early, late = list_checkpoints(tmp_path / "checkpoints")
     late.write_bytes(late.read_bytes()[:1000])  # truncated mid-write by a full disk, say
-    orphan = tmp_path / "checkpoints" / ".checkpoint-00000006.pt.x1y2.tmp"
+    orphan = tmp_path / "checkpoints" / ".checkpoint-00000006.pt.x1y2z3w4.tmp"
     orphan.write_bytes(b"partial")
     with pytest.raises(CorruptCheckpointError, match=re.escape(str(late))):
         read_checkpoint(late)

@@ -197,6 +197,22 @@ def test_a_folder_that_is_not_a_run_is_refused_untouched(tmp_path):
         Trainer(tiny_config(tmp_path, "train.steps=1", "run_dir="))
 
 
+def test_only_temporary_files_of_atomic_writes_are_orphans(tmp_path):
+    """A kill mid-write leaves ``.<name>.<8 random>.tmp`` (atomic_path's mkstemp): only such
+    files are removed by the next writer, never a user's own ``.tmp`` files."""
+    import tempfile
+
+    from mvdepth.utils.io import remove_orphans
+
+    mine = [tmp_path / name for name in ("notes.tmp", ".cache.tmp", ".x.tmp")]
+    for path in mine:
+        path.write_text("keep")
+    handle, name = tempfile.mkstemp(dir=tmp_path, prefix=".model.safetensors.", suffix=".tmp")
+    os.close(handle)
+    assert remove_orphans(tmp_path) == [Path(name)]
+    assert all(path.read_text() == "keep" for path in mine)
+
+
 def test_a_run_dir_that_is_not_writable_is_refused(tmp_path, monkeypatch):
     """(Tests run as root, for whom every folder is writable: the check is os.access.)"""
     from mvdepth import runs
@@ -291,6 +307,7 @@ def test_sigterm_checkpoints_and_the_restart_logs_each_step_once(tmp_path):
     step = int(match.group(1))
     assert Path(match.group(2)) == list_checkpoints(run / "checkpoints")[-1]
     assert read_checkpoint(match.group(2))["step"] == step and not RunDir(run).complete
+    assert not (run / "mvdepth-train.log").exists()  # Hydra writes no file of its own
     resumed = subprocess.run(
         [*command[:-4], f"train.steps={step + 2}", *command[-3:]],
         capture_output=True, text=True, env=env, timeout=300,

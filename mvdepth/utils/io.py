@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -28,6 +29,10 @@ def publish(tmp: str | Path, path: str | Path) -> None:
 
 TEMPORARY_SUFFIX = ".tmp"
 """Temporary files of :func:`atomic_path` are ``.<name>.<random>.tmp`` beside their target."""
+
+_ORPHAN = re.compile(r"\..+\.[a-z0-9_]{8}" + re.escape(TEMPORARY_SUFFIX))
+"""A name :func:`atomic_path` gives (``mkstemp``'s 8 random characters): nothing else is an
+orphan, so a user's own ``notes.tmp`` or ``.cache.tmp`` is never removed."""
 
 
 @contextmanager
@@ -68,7 +73,7 @@ def remove_orphans(folder: str | Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         return []
-    orphans = [p for p in folder.glob(f".*{TEMPORARY_SUFFIX}") if p.is_file()]
+    orphans = [p for p in folder.iterdir() if _ORPHAN.fullmatch(p.name) and p.is_file()]
     for orphan in orphans:
         orphan.unlink(missing_ok=True)
     return orphans
