@@ -137,6 +137,34 @@ def test_meta_dinov2_checkpoint_loads_into_the_backbone(tmp_path):
         DinoBackbone("vits14_reg4", weights="none", embed_dim=32, depth=1, num_heads=2)
 
 
+def test_convert_tool_takes_config_overrides(tmp_path, capsys):
+    """The converter builds its target model from overrides as every command does: model=tiny
+    as an override gives the file --model tiny gives; a bad override is one line naming it."""
+    import importlib.util
+
+    from safetensors.torch import load_file
+
+    spec = importlib.util.spec_from_file_location(
+        "convert_tool", ROOT / "tools" / "convert_vggt_checkpoint.py"
+    )
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    vggt = tmp_path / "model.pt"
+    torch.save(dict(GOLDEN["state_dict"]), vggt)
+    tool.main([str(vggt), str(tmp_path / "a.safetensors"), "--model", "tiny"])
+    tool.main([str(vggt), str(tmp_path / "b.safetensors"), "model=tiny", "pe=prope"])
+    a, b = (load_file(tmp_path / name) for name in ("a.safetensors", "b.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    capsys.readouterr()
+    bad_override = [str(vggt), str(tmp_path / "c.safetensors"), "model=tiny", "model.nosuch=1"]
+    for argv, expected in ((bad_override, "nosuch"), ([str(vggt), str(vggt)], "is the input")):
+        with pytest.raises(SystemExit) as stop:
+            tool.main(argv)
+        last = capsys.readouterr().err.strip().splitlines()[-1]  # argparse: usage, then error
+        assert stop.value.code == 2 and expected in last, last
+    assert not (tmp_path / "c.safetensors").exists()
+
+
 def test_convert_tool_round_trip(tmp_path):
     vggt = tmp_path / "model.pt"
     torch.save(dict(GOLDEN["state_dict"]), vggt)

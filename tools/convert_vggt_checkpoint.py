@@ -1,6 +1,8 @@
 """Convert an official VGGT checkpoint (``model.pt``) into an mvdepth safetensors file.
 
     python tools/convert_vggt_checkpoint.py model.pt vggt_1b_depth.safetensors [--model vggt_1b]
+    python tools/convert_vggt_checkpoint.py model.pt custom.safetensors model=small \
+        model.aggregator.depth=4      # any config overrides, as every mvdepth command takes
 
 Keeps the aggregator (DINOv2 included) and the depth head, drops the camera/point/track heads,
 prints what it mapped and dropped, and writes atomically (a crash never leaves a partial file).
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import warnings
+from pathlib import Path
 
 import torch
 
@@ -25,19 +28,25 @@ from mvdepth.utils.io import save_safetensors_atomic
 
 
 @one_line_errors("convert_vggt_checkpoint")
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawTextHelpFormatter
     )
-    parser.add_argument("input", help="VGGT checkpoint (.pt/.pth or .safetensors)")
-    parser.add_argument("output", help="output .safetensors")
+    parser.add_argument("input", type=Path, help="VGGT checkpoint (.pt/.pth or .safetensors)")
+    parser.add_argument("output", type=Path, help="output .safetensors")
+    parser.add_argument(
+        "overrides", nargs="*", help="config overrides of the model to convert into (model=small)"
+    )
     parser.add_argument(
         "--model", default="vggt_1b", help="a model preset (mvdepth/configs/model/)"
     )
-    args = parser.parse_args()
-    cfg = compose(
-        [f"model={args.model}", "pe=rope", "model.backbone.weights=none", "model.weights=null"]
-    )
+    args = parser.parse_intermixed_args(argv)
+    if args.output.resolve() == args.input.resolve():
+        parser.error(f"output {args.output} is the input: write the conversion to a new file")
+    cfg = compose([
+        f"model={args.model}", "pe=rope", *args.overrides, "model.backbone.weights=none",
+        "model.weights=null",
+    ])  # fmt: skip
     with warnings.catch_warnings(), torch.device("meta"):
         warnings.simplefilter("ignore")
         model = build_model(cfg)
