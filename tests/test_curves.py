@@ -254,7 +254,7 @@ def test_summary_table_and_script(tmp_path):
     assert table.splitlines() == [
         "| PE | arkit | co3d |",
         "| --- | --- | --- |",
-        "| gta | 5.6667 ± 0.0000 (n=1, step 1000) | – |",
+        "| gta | 5.6667 (n=1, step 1000) | – |",
         f"| rope | – | 2.6667 ± {2**0.5:.4f} (n=2, step 1000) |",  # smoothed: 5/3, 11/3
     ]
     out = tmp_path / "fig" / "curves"

@@ -272,8 +272,8 @@ def summary_table(
     per: float = 1000,
     datasets: Sequence[str] | None = None,
 ) -> str:
-    """A Markdown table: per PE and dataset, the last smoothed value, mean ± std over seeds,
-    with the number of seeds and the step."""
+    """A Markdown table: per PE and dataset, the last smoothed value, mean ± std over seeds
+    (the mean alone for one seed), with the number of seeds and the step."""
     names = validation_datasets(runs, metric, datasets)
     results = {d: aggregate(runs, d, metric, decay, per) for d in names}
     lines = [
@@ -284,12 +284,12 @@ def summary_table(
         cells = []
         for name in names:
             agg = results[name].get(pe)
-            cells.append(
-                "–"
-                if agg is None
-                else f"{agg.mean[-1]:.4f} ± {agg.std[-1]:.4f} "
-                f"(n={agg.n_seeds}, step {agg.steps[-1]:g})"
-            )
+            if agg is None:
+                cells.append("–")
+                continue
+            # One seed has no spread: a "± 0.0000" would read as a measured one.
+            spread = f" ± {agg.std[-1]:.4f}" if agg.n_seeds > 1 else ""
+            cells.append(f"{agg.mean[-1]:.4f}{spread} (n={agg.n_seeds}, step {agg.steps[-1]:g})")
         lines.append(f"| {pe} | {' | '.join(cells)} |")
     return "\n".join(lines)
 
