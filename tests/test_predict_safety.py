@@ -329,7 +329,9 @@ def test_large_views_bound_the_cloud_and_sheets_not_the_depth_maps(
     depth = np.linspace(2, 3, height * width, dtype=np.float32).reshape(height, width)
     confidence = np.ones((height, width), np.float32)
     prediction = Prediction([v.name for v in views], [depth] * 2, [confidence] * 2, views)
-    paths = write_prediction(prediction, tmp_path / "big", confidence_percentile=0)
+    paths = write_prediction(
+        prediction, tmp_path / "big", confidence_percentile=0, max_points=None
+    )  # no cap on the whole cloud: only the per-view bound
     points = trimesh.load(paths["ply"]).vertices
     assert 0.5 * CLOUD_POINTS_PER_VIEW < len(points) / 2 <= CLOUD_POINTS_PER_VIEW, len(points)
     assert np.load(tmp_path / "big" / "depth" / "big_0.png.npy").shape == (height, width)

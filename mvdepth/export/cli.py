@@ -6,7 +6,23 @@ mvdepth-predict RUN --images ... --cameras ... --out ... pe=none   # overrides o
 
 The model, PE and input width come from the run (its training width unless --width is given);
 overrides change the run's stored config as in mvdepth-train. Writes prediction.json beside the
-outputs: the weights used, the width, the cameras file and the views in order.
+outputs: the weights used and their training step (for a run's model.safetensors, the step of
+its newest checkpoint), the width, the cameras file and the views in order.
+
+--images is a folder, or a list file of image names as the camera file names them (COLMAP
+image names): each is looked up beside the list file first, else in the cameras' images folder
+(<project>/images for a COLMAP model <project>/sparse/0; a JSON camera file's own folder).
+
+The cloud files hold at most --max-points points (default 200,000; 0: all), a random subset
+with a fixed seed after the confidence filter. With --depth-gt FOLDER (a ground-truth depth
+<FOLDER>/<image name>.npy per view, float32 z-depth in the cameras' units, 0 where unknown, as
+tools/export_sample.py --colmap writes), the prediction's depth error is printed per view and
+overall (MAE and AbsRel on the pixels where the truth is finite and > 0, as predicted and after
+one per-scene median scale alignment) and recorded in prediction.json under "depth_error".
+
+python tools/export_sample.py --colmap sample/
+mvdepth-predict RUN --images sample/images --cameras sample/sparse/0 --out pred/ \\
+    --depth-gt sample/depth
 
 Everything is written under --out (and the COLMAP model under --colmap-out): image a.png gives
 depth/a.png.npy, depth/a.png.png, confidence/a.png.npy and sheets/a.png.png, whatever folder
@@ -33,6 +49,7 @@ import torch
 from mvdepth.errors import UserError
 from mvdepth.export.cameras import PosedImage, write_colmap_text
 from mvdepth.export.predict import (
+    MAX_CLOUD_POINTS,
     PredictInputError,
     aspect_warning,
     cameras_facing_cloud,
@@ -40,12 +57,16 @@ from mvdepth.export.predict import (
     check_no_overwrite,
     check_writable,
     choose_images,
+    depth_error_lines,
+    depth_errors,
+    depth_gt_files,
     input_files,
     input_width,
     predict_depth,
     prediction_files,
     prediction_record,
     read_views,
+    weights_step,
     write_prediction,
 )
 from mvdepth.utils.cli import one_line_errors
@@ -63,6 +84,18 @@ def ply_cloud(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(cloud.vertices), np.asarray(cloud.colors)[:, :3]
 
 
+def max_views_warning(cfg, max_views: int | None) -> str | None:
+    """A warning when ``--max-views`` is above the most views the run trained with
+    (``data.views[1]``), else ``None``."""
+    trained = int(cfg.data.views[1])
+    if max_views is None or max_views <= trained:
+        return None
+    return (
+        f"--max-views {max_views} is above the most views this model was trained with "
+        f"({trained}, data.views): its depth may be worse with more views per forward"
+    )
+
+
 @one_line_errors("mvdepth-predict")
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
@@ -74,8 +107,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("overrides", nargs="*", help="config changes, e.g. pe=none")
     parser.add_argument(
         "--images", type=Path, required=True,
-        help="folder of the images, or a list file of image names (a subset of the cameras'); "
-        "files under --out are never inputs",
+        help="folder of the images, or a list file of image names as the camera file names them "
+        "(a subset of the cameras'), looked up beside the list file, else in the cameras' "
+        "images folder (<project>/images for a COLMAP model <project>/sparse/0); files under "
+        "--out are never inputs",
     )  # fmt: skip
     parser.add_argument(
         "--cameras", type=Path, required=True,
@@ -94,8 +129,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--voxel-size", type=float, help="voxel down-sampling, in camera units")
     parser.add_argument(
         "--max-views", type=int,
-        help="views per forward (default: the most the run trained with, data.views); more "
-        "views are predicted in groups of nearby cameras and fused",
+        help="views per forward (default: the most the run trained with, data.views; more warns); "
+        "more views are predicted in groups of nearby cameras and fused",
+    )  # fmt: skip
+    parser.add_argument(
+        "--max-points", type=int, default=MAX_CLOUD_POINTS,
+        help=f"most points in the cloud files (default {MAX_CLOUD_POINTS:,}; 0: no cap): a "
+        "random subset with a fixed seed, after the confidence filter",
+    )  # fmt: skip
+    parser.add_argument(
+        "--depth-gt", type=Path, metavar="FOLDER",
+        help="ground-truth depth <FOLDER>/<image name>.npy per view (float32, cameras' units, "
+        "0 where unknown): print and record the depth error (MAE, AbsRel; also median-aligned)",
     )  # fmt: skip
     parser.add_argument(
         "--colmap-out", type=Path,
@@ -117,11 +162,16 @@ def main(argv: list[str] | None = None) -> None:
         raise PredictInputError(f"--voxel-size must be > 0, got {args.voxel_size}")
     if args.max_views is not None and args.max_views < 2:
         raise PredictInputError(f"--max-views must be >= 2, got {args.max_views}")
+    if args.max_points < 0:
+        raise PredictInputError(f"--max-points must be >= 0 (0: no cap), got {args.max_points}")
     check_writable(args.out, "--out")
     if args.colmap_out is not None:
         check_writable(args.colmap_out, "--colmap-out")
     chosen = choose_images(args.cameras, args.images, out=args.out)
     inputs = input_files(args.cameras, args.images, [path for _, path, _ in chosen])
+    if args.depth_gt is not None:
+        gt_files = depth_gt_files(args.depth_gt, chosen)
+        inputs += list(gt_files.values())
     check_no_overwrite(prediction_files([name for name, _, _ in chosen], args.out), inputs)
     if args.colmap_out is not None:
         check_no_overwrite([args.colmap_out / f for f in COLMAP_FILES], inputs, "--colmap-out")
@@ -137,9 +187,11 @@ def main(argv: list[str] | None = None) -> None:
         if isinstance(error, UserError) or getattr(error, "errno", None):
             raise
         raise PredictInputError(" ".join(str(error).split())) from error
+    if step is None:
+        step = weights_step(weights)
     width, warning = input_width(cfg, args.width)
     views = read_views(chosen, args.cameras)
-    for message in (warning, aspect_warning(cfg, views)):
+    for message in (warning, aspect_warning(cfg, views), max_views_warning(cfg, args.max_views)):
         if message:
             print(f"mvdepth-predict: warning: {message}", file=sys.stderr)
     check = check_colmap_cameras(args.cameras, views)
@@ -167,8 +219,13 @@ def main(argv: list[str] | None = None) -> None:
         )  # fmt: skip
     paths = write_prediction(
         prediction, args.out, confidence_percentile=args.confidence_percentile,
-        voxel_size=args.voxel_size,
+        voxel_size=args.voxel_size, max_points=args.max_points, log=print,
     )  # fmt: skip
+    errors = None
+    if args.depth_gt is not None:
+        errors = depth_errors(prediction, gt_files)
+        print("\n".join(depth_error_lines(errors)))
+        errors = {"ground_truth": str(args.depth_gt.resolve()), **errors}
     cloud_points, cloud_colors = ply_cloud(paths["ply"])
     if args.colmap_out is not None:
         posed = [PosedImage(v.name, v.extrinsics, v.intrinsics, v.image.shape[:2]) for v in views]
@@ -186,7 +243,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     record = prediction_record(
         prediction, weights=weights, step=step, cfg=cfg, width=width, cameras=args.cameras,
-        images=args.images, max_views=max_views,
+        images=args.images, max_views=max_views, depth_error=errors,
     )  # fmt: skip
     write_text_atomic(args.out / "prediction.json", json.dumps(record, indent=2) + "\n")
     print(f"depth maps: {args.out}/depth/ (.npy float32 in camera units, .png), confidence:")

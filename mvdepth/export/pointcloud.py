@@ -110,6 +110,18 @@ def filter_confidence(cloud: PointCloud, percentile: float) -> PointCloud:
     return cloud
 
 
+def thin_cloud(cloud: PointCloud, most: int | None, seed: int = 0) -> PointCloud:
+    """At most ``most`` points of ``cloud``: a random subset drawn with ``seed`` (the same
+    points every time), in the cloud's order; the whole cloud when it fits or ``most`` is
+    ``None`` or 0."""
+    if most is not None and most < 0:
+        raise ValueError(f"the most points must be >= 0, got {most}")
+    if not most or len(cloud) <= most:
+        return cloud
+    keep = np.sort(np.random.default_rng(seed).choice(len(cloud), most, replace=False))
+    return cloud.subset(keep)
+
+
 def sample_cloud(item: dict) -> PointCloud:
     """The ground-truth cloud of a dataset item, in the dataset's own world frame and units
     (the normalisation undone with ``reference_extrinsics`` and ``scale``), to check loaders."""

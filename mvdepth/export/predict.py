@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 import re
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,6 +60,7 @@ from mvdepth.export.pointcloud import (
     export_cloud,
     filter_confidence,
     merge_clouds,
+    thin_cloud,
 )
 from mvdepth.geometry import PATCH_SIZE, normalize_scene, resize_intrinsics
 from mvdepth.utils.io import atomic_path, write_bytes_atomic
@@ -80,6 +81,9 @@ CLOUD_POINTS_PER_VIEW = 1_000_000
 """The most points a view adds to the fused cloud: a larger view is unprojected from a regular
 grid of every ``k``-th pixel in both directions (the smallest ``k`` that fits). A 518x392 view
 keeps all its pixels, 1920x1080 every 2nd, 8000x6000 every 7th (980k points)."""
+MAX_CLOUD_POINTS = 200_000
+"""The most points :func:`write_prediction` writes to the cloud files by default (a random
+subset with a fixed seed, after the confidence filter; ``mvdepth-predict --max-points``)."""
 SHEET_SIDE = 1024
 """Contact sheets are drawn from a copy of at most this many pixels a side (a sheet panel is
 ~320 pixels wide): matplotlib takes gigabytes for a full-size 8000x6000 panel."""
@@ -243,31 +247,61 @@ class PosedView:
     path: Path | None = None
 
 
-def list_images(images: str | Path, *, out: str | Path | None = None) -> dict[str, Path]:
+def camera_images_folder(cameras: str | Path) -> Path:
+    """Where the camera file's image names are relative to: for a COLMAP model
+    ``<project>/sparse/0`` (or ``<project>/sparse``) the project's ``<project>/images``, for
+    another COLMAP folder ``<folder>/../images``, and for a JSON camera file (nerfstudio
+    ``transforms.json``, mvdepth's) its own folder."""
+    cameras = Path(cameras)
+    if not cameras.is_dir():
+        return cameras.parent
+    if cameras.name == "sparse":
+        return cameras.parent / "images"
+    if cameras.parent.name == "sparse":
+        return cameras.parent.parent / "images"
+    return cameras.parent / "images"
+
+
+def list_images(
+    images: str | Path, *, out: str | Path | None = None, cameras: str | Path | None = None
+) -> dict[str, Path]:
     """The chosen image files by name (as the camera file names them), sorted.
 
     ``images`` is a folder (every image file under it, named by its path relative to the
-    folder) or a list file (one image name per line as the camera file names it, relative to
-    the list file's folder or absolute; ``#`` comments and blank lines skipped). In a folder,
+    folder) or a list file (one image name per line as the camera file names it, or an
+    absolute path; ``#`` comments and blank lines skipped). A listed name is looked up
+    relative to the list file's folder first, else (with ``cameras``) relative to the camera
+    file's images folder (:func:`camera_images_folder`: ``<project>/images`` for a COLMAP
+    model ``<project>/sparse/0``), so a list file can be kept anywhere. In a folder,
     prediction outputs are never inputs: with ``out`` (the folder the outputs will go to)
     inside ``images`` every file under ``out`` is left out, and with ``images`` inside ``out``
     (or equal) the outputs :func:`write_prediction` writes there; so are those of any earlier
     prediction in it (a folder holding a :data:`RECORD_FILE`, ``images`` too). Raises
-    :class:`PredictInputError` for a listed image that is missing or not a file.
+    :class:`PredictInputError` naming both places for a listed image found in neither.
     """
     images = Path(images)
     if images.is_file():
-        root = images.parent
+        roots = [images.parent]
+        if cameras is not None:
+            fallback = camera_images_folder(cameras)
+            if fallback.resolve() != images.parent.resolve():
+                roots.append(fallback)
         names = [
             line.strip()
             for line in images.read_text().splitlines()
             if line.strip() and not line.strip().startswith("#")
         ]
-        files = {name: root / name for name in names}
-        absent = [name for name, f in files.items() if not f.is_file()]
+        files, absent = {}, []
+        for name in names:
+            found = next((root / name for root in roots if (root / name).is_file()), None)
+            if found is None:
+                absent.append(name)
+            else:
+                files[name] = found
         if absent:
+            where = " nor under ".join(str(root) for root in roots)
             raise PredictInputError(
-                f"{len(absent)} image(s) listed in {images} are not under {root}: {absent[:5]}"
+                f"{len(absent)} image(s) listed in {images} are not under {where}: {absent[:5]}"
             )
         return dict(sorted(files.items()))
     if not images.is_dir():
@@ -302,7 +336,7 @@ def choose_images(
     without decoding any. The camera file may describe more images than are chosen (a few
     photos of a large COLMAP model): those are left out. Raises :class:`PredictInputError`
     naming the files for a chosen image without a camera, or for no image at all."""
-    files = list_images(images, out=out)
+    files = list_images(images, out=out, cameras=cameras)
     posed = {p.name: p for p in read_cameras(cameras)}
     without_camera = sorted(set(files) - set(posed))
     if without_camera:
@@ -597,6 +631,8 @@ def write_prediction(
     voxel_size: float | None = None,
     sheets: bool = True,
     max_points_per_view: int | None = CLOUD_POINTS_PER_VIEW,
+    max_points: int | None = MAX_CLOUD_POINTS,
+    log: Callable[[str], None] | None = None,
 ) -> dict[str, Path]:
     """``out/depth/<stem>.npy`` (float32, input units, full resolution) and ``.png``
     (colourised, :func:`colorize_depth`), ``out/confidence/<stem>.npy``,
@@ -604,7 +640,10 @@ def write_prediction(
     ``<stem>`` the view's :func:`output_stem`, and ``out/cloud.{ply,glb}`` +
     ``out/cloud_preview.png`` (each view unprojected from at most ``max_points_per_view``
     pixels, a regular grid; ``None``: all; then points below the ``confidence_percentile`` of
-    their confidences dropped). Returns the cloud's files.
+    their confidences dropped, then at most ``max_points`` kept, a random subset with a fixed
+    seed, :func:`mvdepth.export.pointcloud.thin_cloud`; ``None`` or 0: all). ``log`` (e.g.
+    ``print``) is told how many points the cloud files hold of how many. Returns the cloud's
+    files.
 
     Refuses (:class:`PredictInputError`, before writing anything) two views with one output
     (:func:`output_stems`) and an output that is a view's own image file
@@ -637,6 +676,12 @@ def write_prediction(
     cloud = merge_clouds(clouds)
     if confidence_percentile is not None:
         cloud = filter_confidence(cloud, confidence_percentile)
+    total = len(cloud)
+    cloud = thin_cloud(cloud, max_points)
+    if log is not None:
+        cap = f" (--max-points {max_points:,}, a random subset)" if len(cloud) < total else ""
+        voxel = f", before voxel down-sampling by {voxel_size:g}" if voxel_size else ""
+        log(f"cloud: wrote {len(cloud):,} of {total:,} points{cap}{voxel}")
     return export_cloud(
         cloud, out, extrinsics=torch.from_numpy(np.stack([v.extrinsics for v in views])),
         intrinsics=torch.from_numpy(np.stack([v.intrinsics for v in views])),
@@ -681,10 +726,12 @@ def prediction_record(
     cameras: Path,
     images: Path,
     max_views: int | None = None,
+    depth_error: dict | None = None,
 ) -> dict:
     """What ``prediction.json`` says of a prediction: the weights file (and its step), the
     model and PE, the input width and shape, the cameras file and images (folder or list), the
-    views in the order the model saw them and the most views per forward."""
+    views in the order the model saw them, the most views per forward and, when ground truth
+    was given, the ``depth_error`` (:func:`depth_errors`)."""
     first = prediction.views[0].image.shape
     return {
         "weights": str(Path(weights).resolve()), "step": step, "run": str(cfg.name),
@@ -692,4 +739,125 @@ def prediction_record(
         "input_size": list(target_shape(first[0] / first[1], width)),
         "cameras": str(Path(cameras).resolve()), "images": str(Path(images).resolve()),
         "views": list(prediction.names), "max_views": max_views,
+        **({} if depth_error is None else {"depth_error": depth_error}),
     }  # fmt: skip
+
+
+def weights_step(weights: str | Path) -> int | None:
+    """The training step of a run's ``model.safetensors`` (which does not store it): the step
+    of the run's newest checkpoint (the trainer saves one at the last step), else the last
+    step in its ``metrics.jsonl``; ``None`` for weights outside a run."""
+    import json
+
+    from mvdepth.runs import RunDir, checkpoint_step, list_checkpoints
+
+    run = RunDir.of(weights)
+    checkpoints = list_checkpoints(run.checkpoints)
+    if checkpoints:
+        return checkpoint_step(checkpoints[-1])
+    if not run.metrics.is_file():
+        return None
+    steps = []
+    for line in run.metrics.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue  # a torn last line
+        if isinstance(row, dict) and isinstance(row.get("step"), int):
+            steps.append(row["step"])
+    return max(steps, default=None)
+
+
+def depth_gt_files(
+    folder: str | Path, chosen: list[tuple[str, Path, PosedImage]]
+) -> dict[str, Path]:
+    """The ground-truth depth file ``<folder>/<image name>.npy`` of each chosen view (as
+    ``tools/export_sample.py --colmap`` writes them: float32 z-depth in the cameras' units, 0
+    where unknown), checked without reading the maps: raises :class:`PredictInputError` naming
+    the file for one that is missing, not a 2-D numeric array, or not its image's size."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise PredictInputError(f"--depth-gt {folder} is not a folder")
+    files = {}
+    for name, _, camera in chosen:
+        path = folder / f"{output_stem(name)}.npy"
+        if not path.is_file():
+            raise PredictInputError(f"--depth-gt: no ground truth {path} for image {name}")
+        try:
+            array = np.load(path, mmap_mode="r", allow_pickle=False)
+        except (OSError, ValueError) as error:
+            raise PredictInputError(f"--depth-gt: {path} is not a .npy array ({error})") from None
+        height, width = camera.size
+        if array.ndim != 2 or array.dtype.kind not in "fiu":
+            raise PredictInputError(
+                f"--depth-gt: {path} is a {array.dtype} array of shape {array.shape}, expected "
+                f"a {height}x{width} depth map (height, width)"
+            )
+        if tuple(array.shape) != (height, width):
+            raise PredictInputError(
+                f"--depth-gt: {path} is {array.shape[1]}x{array.shape[0]} but image {name} is "
+                f"{width}x{height}"
+            )
+        files[name] = path
+    return files
+
+
+def depth_errors(prediction: Prediction, gt_files: dict[str, Path]) -> dict:
+    """The prediction's depth against ground truth (:func:`depth_gt_files`) on the valid
+    pixels (ground truth finite and > 0), in the cameras' units: per view and over all of
+    them (every valid pixel of every view weighs the same), the mean absolute error ``mae``
+    and ``abs_rel`` (mean of ``|pred - gt| / gt``), as predicted and after one per-scene
+    median scale alignment (``scale``: the median of gt over the median of the prediction over
+    all valid pixels; ``mae_aligned``, ``abs_rel_aligned``). A view without valid pixels has
+    ``None`` errors."""
+    pairs = []
+    for name, depth in zip(prediction.names, prediction.depth, strict=True):
+        gt = np.load(gt_files[name]).astype(np.float64)
+        valid = np.isfinite(gt) & (gt > 0)
+        pairs.append((name, depth[valid].astype(np.float64), gt[valid]))
+    predicted = np.concatenate([p for _, p, _ in pairs])
+    truth = np.concatenate([g for _, _, g in pairs])
+    scale = None
+    if truth.size and np.median(predicted) > 0:
+        scale = float(np.median(truth) / np.median(predicted))
+
+    def errors(pred: np.ndarray, gt: np.ndarray) -> dict:
+        if not gt.size:
+            return {"pixels": 0, "mae": None, "abs_rel": None}
+        out = {"pixels": int(gt.size)}
+        for suffix, factor in (("", 1.0), ("_aligned", scale)):
+            if factor is None:
+                out[f"mae{suffix}"] = out[f"abs_rel{suffix}"] = None
+                continue
+            error = np.abs(pred * factor - gt)
+            out[f"mae{suffix}"] = float(error.mean())
+            out[f"abs_rel{suffix}"] = float((error / gt).mean())
+        return out
+
+    return {
+        "scale": scale,
+        "views": {name: errors(pred, gt) for name, pred, gt in pairs},
+        "overall": errors(predicted, truth),
+    }
+
+
+def depth_error_lines(result: dict) -> list[str]:
+    """:func:`depth_errors` as lines to print: one per view, then the overall one."""
+
+    def line(label: str, e: dict) -> str:
+        if e["mae"] is None:
+            return f"{label}: no valid ground-truth pixels"
+        text = f"{label}: MAE {e['mae']:.4g}, AbsRel {e['abs_rel']:.4f}"
+        if e.get("mae_aligned") is not None:
+            text += (
+                f"; median-aligned MAE {e['mae_aligned']:.4g}, AbsRel {e['abs_rel_aligned']:.4f}"
+            )
+        return f"{text} ({e['pixels']:,} px)"
+
+    scale = result["scale"]
+    lines = [line(f"  {name}", e) for name, e in result["views"].items()]
+    aligned = "" if scale is None else f", median scale alignment x{scale:.4g}"
+    lines.append(
+        line(f"depth error vs ground truth (camera units{aligned}), all views", result["overall"])
+    )
+    return lines
