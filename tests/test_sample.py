@@ -124,8 +124,8 @@ def test_predict_with_depth_gt_and_a_point_cap(sample, tiny_run, tmp_path, capsy
         "--max-points", "1000", "--confidence-percentile", "0",
     ])  # fmt: skip
     printed = capsys.readouterr().out
-    print(printed)
     record = json.loads((out / "prediction.json").read_text())
+    assert record["confidence_percentile"] == 0  # where mvdepth-view's slider starts
     errors = record["depth_error"]
     assert errors["ground_truth"] == str((sample / "depth").resolve())
     assert sorted(errors["views"]) == NAMES

@@ -248,3 +248,29 @@ def test_a_port_in_use_or_an_address_not_this_machines_ends_in_one_line(
     assert f"--port {taken}: in use" in line
     line = one_error_line(capsys, view_cli.main, [*args, "--host", "192.0.2.1"])  # TEST-NET-1
     assert "--host '192.0.2.1'" in line and "cannot listen" in line
+
+
+def test_the_confidence_slider_starts_where_predict_filtered(tmp_path):
+    """prediction.json's confidence_percentile (mvdepth-predict --confidence-percentile) is
+    where the slider starts: the first cloud drawn is the one predict wrote, not every point."""
+    import json
+
+    from mvdepth.export.viewer import prediction_scene
+
+    folder = prediction_folder(tmp_path)
+    ramp = np.arange(12 * 16, dtype=np.float32).reshape(12, 16)
+    for path in (folder / "confidence").glob("*.npy"):
+        np.save(path, ramp)
+    record = json.loads((folder / "prediction.json").read_text())
+    assert prediction_scene(folder).confidence_percentile == 0.0  # older records: every point
+    (folder / "prediction.json").write_text(json.dumps({**record, "confidence_percentile": 30}))
+    scene = prediction_scene(folder)
+    assert scene.confidence_percentile == 30.0
+    viewer = Viewer([scene], port=free_port())
+    try:
+        drawn = viewer._handles[0, 0][0].points
+        assert viewer.percentile == 30.0 and len(drawn) == int(
+            np.sum(ramp >= np.percentile(ramp, 30))
+        )
+    finally:
+        viewer.close()

@@ -244,6 +244,7 @@ def main(argv: list[str] | None = None) -> None:
     record = prediction_record(
         prediction, weights=weights, step=step, cfg=cfg, width=width, cameras=args.cameras,
         images=args.images, max_views=max_views, depth_error=errors,
+        confidence_percentile=args.confidence_percentile,
     )  # fmt: skip
     write_text_atomic(args.out / "prediction.json", json.dumps(record, indent=2) + "\n")
     print(f"depth maps: {args.out}/depth/ (.npy float32 in camera units, .png), confidence:")

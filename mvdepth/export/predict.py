@@ -727,11 +727,13 @@ def prediction_record(
     images: Path,
     max_views: int | None = None,
     depth_error: dict | None = None,
+    confidence_percentile: float | None = None,
 ) -> dict:
     """What ``prediction.json`` says of a prediction: the weights file (and its step), the
     model and PE, the input width and shape, the cameras file and images (folder or list), the
-    views in the order the model saw them, the most views per forward and, when ground truth
-    was given, the ``depth_error`` (:func:`depth_errors`)."""
+    views in the order the model saw them, the most views per forward, the confidence
+    percentile the cloud was filtered at (where the viewer's slider starts) and, when ground
+    truth was given, the ``depth_error`` (:func:`depth_errors`)."""
     first = prediction.views[0].image.shape
     return {
         "weights": str(Path(weights).resolve()), "step": step, "run": str(cfg.name),
@@ -739,6 +741,7 @@ def prediction_record(
         "input_size": list(target_shape(first[0] / first[1], width)),
         "cameras": str(Path(cameras).resolve()), "images": str(Path(images).resolve()),
         "views": list(prediction.names), "max_views": max_views,
+        "confidence_percentile": confidence_percentile,
         **({} if depth_error is None else {"depth_error": depth_error}),
     }  # fmt: skip
 

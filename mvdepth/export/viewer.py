@@ -63,6 +63,9 @@ class Scene:
     extrinsics: np.ndarray
     intrinsics: np.ndarray
     confidences: list[np.ndarray] | None = None
+    confidence_percentile: float = 0.0
+    """Where the confidence slider starts (a prediction: the percentile its cloud was filtered
+    at, ``mvdepth-predict --confidence-percentile``), so the viewer first shows that cloud."""
 
     def __post_init__(self) -> None:
         count = len(self.names)
@@ -187,6 +190,7 @@ def prediction_scene(folder: str | Path) -> Scene:
         confidences=maps("confidence"),
         extrinsics=np.stack([views[n].extrinsics for n in names]),
         intrinsics=np.stack([views[n].intrinsics for n in names]),
+        confidence_percentile=float(record.get("confidence_percentile") or 0.0),
     )
 
 
@@ -363,6 +367,8 @@ class Viewer:
         self.server.scene.set_up_direction("-y")  # OpenCV world: y points down
         self._clouds: dict[tuple[int, int], tuple] = {}
         self._handles: dict[tuple[int, int], list] = {}
+        # Every cloud starts as filtered as the most filtered scene was written (the slider's).
+        self.percentile = max(float(s.confidence_percentile) for s in scenes)
         centres = [camera_centers(torch.from_numpy(s.extrinsics)).numpy() for s in scenes]
         extent = max(float(np.ptp(np.concatenate(centres), axis=0).max()), 1e-3)
         shift = 0.0
@@ -375,7 +381,7 @@ class Viewer:
             radius = point_size or size / 900
             for i, cloud in enumerate(clouds):
                 self._clouds[k, i] = (cloud, offset, radius, f"/{scene.label}/{i:03d}")
-                self._handles[k, i] = [self._draw_cloud(k, i, 0.0)]
+                self._handles[k, i] = [self._draw_cloud(k, i, self.percentile)]
                 height, width = scene.images[i].shape[:2]
                 fy = scene.intrinsics[i][1, 1]
                 c2w = np.linalg.inv(scene.extrinsics[i])
@@ -417,7 +423,7 @@ class Viewer:
         gui = self.server.gui
         gui.add_markdown(" | ".join(f"**{s.label}** ({len(s.names)} views)" for s in scenes))
         if any(s.confidences is not None for s in scenes):
-            slider = gui.add_slider("confidence percentile", 0, 95, 5, 0)
+            slider = gui.add_slider("confidence percentile", 0, 95, 5, self.percentile)
 
             @slider.on_update
             def _(_event) -> None:
