@@ -351,6 +351,7 @@ def test_cli_runs_the_demo_for_a_few_steps(tmp_path):
     ]  # fmt: skip
     out = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
+    assert f"run: {tmp_path} (" in out.stdout and f"mvdepth-eval {tmp_path}" in out.stdout
     assert (
         "val/synthetic/l1: step 0" in out.stdout
         and "predicting the training mean depth" in out.stdout

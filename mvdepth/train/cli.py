@@ -76,6 +76,18 @@ def _train(cfg: DictConfig) -> None:
                     f"{key}: step 0 {initial[key]:.4f} -> final {final[key]:.4f} "
                     f"(predicting the training mean depth: {final[base]:.4f})"
                 )
+    print(next_steps(summary["run_dir"]))
+
+
+def next_steps(run_dir: str) -> str:
+    """What a finished run prints last: where it is and the commands that use it."""
+    return "\n".join([
+        f"run: {run_dir} (model.safetensors, metrics.jsonl, curves.png)",
+        "next:",
+        f"  mvdepth-eval {run_dir}                     # every checkpoint on the validation sets",
+        f"  mvdepth-view --run {run_dir}               # a validation sample in 3D, with its truth",
+        f"  mvdepth-predict {run_dir} --images IMAGES --cameras CAMERAS --out OUT",
+    ])  # fmt: skip
 
 
 @one_line_errors(PROG)

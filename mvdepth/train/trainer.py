@@ -536,7 +536,9 @@ class Trainer:
                 plot_curves(self.run_dir.metrics, self.run_dir.curves)
         if self.writer is not None:
             self.writer.close()
-        summary.update(step=self.step, nonfinite_steps=self.nonfinite["total"])
+        summary.update(
+            step=self.step, nonfinite_steps=self.nonfinite["total"], run_dir=str(self.run_dir.root)
+        )
         self.accelerator.wait_for_everyone()
         return summary
 
