@@ -362,12 +362,13 @@ def load_pt(path: str | Path, *, mmap: bool = False):
         ) from error
 
 
-def read_checkpoint(path: str | Path) -> dict:
-    """A training checkpoint's state (loaded by :func:`load_pt`: no code from the file runs);
-    :class:`CorruptCheckpointError` naming the file for a truncated, garbled or incomplete one,
-    :class:`UnsafeCheckpointError` for one that holds code."""
+def read_checkpoint(path: str | Path, *, mmap: bool = False) -> dict:
+    """A training checkpoint's state (loaded by :func:`load_pt`: no code from the file runs;
+    ``mmap``: tensors are read only when used); :class:`CorruptCheckpointError` naming the
+    file for a truncated, garbled or incomplete one, :class:`UnsafeCheckpointError` for one
+    that holds code."""
     path = Path(path)
-    state = load_pt(path)
+    state = load_pt(path, mmap=mmap)
     missing = [
         k for k in ("model", "config", "step") if not isinstance(state, dict) or k not in state
     ]
@@ -612,6 +613,18 @@ def safetensors_problem(path: str | Path) -> str | None:
             return None
     except Exception as error:  # safetensors raises its own SafetensorError for every case
         return " ".join(str(error).split())
+
+
+def weights_step(weights: str | Path) -> int | None:
+    """The training step of a run's ``model.safetensors`` (which does not store it): the step
+    of the run's newest checkpoint (the trainer saves one at the last step), else the last
+    step in its ``metrics.jsonl``; ``None`` for weights outside a run."""
+    run = RunDir.of(weights)
+    saved = run.list_checkpoints()
+    if saved:
+        return checkpoint_step(saved[-1])
+    steps = [row["step"] for row in read_jsonl(run.metrics) if isinstance(row.get("step"), int)]
+    return max(steps, default=None)
 
 
 def model_file(path: str | Path) -> Path:

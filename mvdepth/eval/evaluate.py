@@ -324,7 +324,7 @@ def final_weights_check(weights: str | Path) -> dict | None:
         "step": checkpoint_step(newest), "tensors": 0, "equal": False, "differs": None,
     }  # fmt: skip
     try:
-        state = read_checkpoint(newest)
+        state = read_checkpoint(newest, mmap=True)  # the optimiser state is never read
     except UserError as error:  # unreadable or refused: nothing shows it equal
         record["differs"] = f"the checkpoint is unreadable ({' '.join(str(error).split())})"
         return record

@@ -46,7 +46,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mvdepth.errors import UserError
 from mvdepth.export.cameras import PosedImage, write_colmap_text
 from mvdepth.export.predict import (
     MAX_CLOUD_POINTS,
@@ -66,7 +65,6 @@ from mvdepth.export.predict import (
     prediction_files,
     prediction_record,
     read_views,
-    weights_step,
     write_prediction,
 )
 from mvdepth.utils.cli import one_line_errors
@@ -176,17 +174,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.colmap_out is not None:
         check_no_overwrite([args.colmap_out / f for f in COLMAP_FILES], inputs, "--colmap-out")
 
-    from mvdepth.runs import load_model, model_file
+    from mvdepth.runs import load_model, model_file, weights_step
 
-    try:
-        weights = model_file(args.model)
-        model, cfg, step = load_model(weights, args.overrides)
-    except (FileNotFoundError, ValueError) as error:
-        # The run loader names the file in plain FileNotFoundError / ValueError (a missing run,
-        # weights of another model): the user's files, not a bug.
-        if isinstance(error, UserError) or getattr(error, "errno", None):
-            raise
-        raise PredictInputError(" ".join(str(error).split())) from error
+    # Its errors name the file (UserErrors, FileNotFoundError): one line by one_line_errors.
+    weights = model_file(args.model)
+    model, cfg, step = load_model(weights, args.overrides)
     if step is None:
         step = weights_step(weights)
     width, warning = input_width(cfg, args.width)

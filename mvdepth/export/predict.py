@@ -746,31 +746,6 @@ def prediction_record(
     }  # fmt: skip
 
 
-def weights_step(weights: str | Path) -> int | None:
-    """The training step of a run's ``model.safetensors`` (which does not store it): the step
-    of the run's newest checkpoint (the trainer saves one at the last step), else the last
-    step in its ``metrics.jsonl``; ``None`` for weights outside a run."""
-    import json
-
-    from mvdepth.runs import RunDir, checkpoint_step, list_checkpoints
-
-    run = RunDir.of(weights)
-    checkpoints = list_checkpoints(run.checkpoints)
-    if checkpoints:
-        return checkpoint_step(checkpoints[-1])
-    if not run.metrics.is_file():
-        return None
-    steps = []
-    for line in run.metrics.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except ValueError:
-            continue  # a torn last line
-        if isinstance(row, dict) and isinstance(row.get("step"), int):
-            steps.append(row["step"])
-    return max(steps, default=None)
-
-
 def depth_gt_files(
     folder: str | Path, chosen: list[tuple[str, Path, PosedImage]]
 ) -> dict[str, Path]:
