@@ -22,9 +22,8 @@ input (an image, the list file, a camera file). Every file is written atomically
 Memory is bounded for large images: the depth and confidence ``.npy`` and the colourised
 depth stay at the image's full resolution, but the contact sheets are drawn from a copy of at
 most :data:`SHEET_SIDE` pixels a side and the cloud is unprojected from a regular subsample of
-at most :data:`CLOUD_POINTS_PER_VIEW` pixels per view. Two 8000x6000 views with a tiny model
-peak at 2.6 GB (19 GB before these bounds), of which ~0.9 GB is torch and the model and ~1 GB
-the images and their full-size maps (what :class:`Prediction` holds: 7 bytes a pixel a view).
+at most :data:`CLOUD_POINTS_PER_VIEW` pixels per view. What stays is the images and their
+full-size maps (what :class:`Prediction` holds: 7 bytes a pixel a view).
 """
 
 from __future__ import annotations
