@@ -7,7 +7,7 @@ A run directory (``run_dir``, written by :mod:`mvdepth.train.trainer`) holds
   scheduler, step, RNG states, data position, the config), written atomically, the last
   ``train.keep`` kept;
 - ``model.safetensors``: all weights, written when the run finishes (a run is complete when
-  this file exists);
+  this file exists), with the config in its metadata (:data:`CONFIG_METADATA_KEY`);
 - ``metrics.jsonl``: one JSON object per log or validation event, each step once;
 - ``machines.jsonl``: the machine of each start (``step`` it started from and
   :func:`mvdepth.utils.machine.machine_info`): a run resumed elsewhere has one row per machine;
@@ -16,7 +16,8 @@ A run directory (``run_dir``, written by :mod:`mvdepth.train.trainer`) holds
 
 Resuming (``resume=auto``) continues the newest checkpoint only when the requested config
 trains the same thing: :func:`check_resume` refuses every other difference, naming the keys.
-:func:`load_model` loads a model from a run, a checkpoint or a weights file.
+:func:`load_model` loads a model from a run, a checkpoint or a weights file (its config from
+the file's metadata, else ``config.yaml`` beside it: a converted VGGT file loads alone).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from mvdepth.errors import UserError
 from mvdepth.utils.io import append_jsonl, atomic_path, read_jsonl, write_text_atomic
@@ -615,6 +617,112 @@ def safetensors_problem(path: str | Path) -> str | None:
         return " ".join(str(error).split())
 
 
+CONFIG_METADATA_KEY = "mvdepth.config"
+"""The safetensors metadata key under which a weights file carries the resolved config it was
+built from (JSON text): written by ``tools/convert_vggt_checkpoint.py`` and into a run's
+``model.safetensors``; :func:`load_model` reads it first, ``config.yaml`` beside the file
+only for files without it."""
+
+
+class MissingConfigError(UserError, FileNotFoundError):
+    """A ``.safetensors`` file with no config: no ``config.yaml`` beside it, none inside it."""
+
+
+class EmbeddedConfigError(UserError, ValueError):
+    """A ``.safetensors`` file whose embedded config (:data:`CONFIG_METADATA_KEY`) is not a
+    readable mvdepth config."""
+
+
+def config_metadata(cfg: DictConfig) -> dict[str, str]:
+    """The safetensors metadata that records ``cfg`` (resolved) in a weights file:
+    ``{CONFIG_METADATA_KEY: <JSON>}``, read back by :func:`embedded_config`."""
+    return {CONFIG_METADATA_KEY: json.dumps(OmegaConf.to_container(cfg, resolve=True))}
+
+
+def embedded_config(path: str | Path) -> DictConfig | None:
+    """The config recorded in the metadata of the ``.safetensors`` file ``path``
+    (:func:`config_metadata`), ``None`` when it has none. The text is parsed as JSON data only
+    (never evaluated) and must be a mapping with ``model``, ``pe`` and ``data`` sections and no
+    ``${...}`` interpolations (a resolved config has none).
+
+    Raises:
+        CorruptCheckpointError: the file's header does not read.
+        EmbeddedConfigError: the recorded text is not such a config; the message names ``path``.
+    """
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), "pt") as f:
+            metadata = f.metadata() or {}
+    except Exception as error:  # safetensors raises its own SafetensorError for every case
+        raise CorruptCheckpointError(
+            f"{path}: unreadable weights ({' '.join(str(error).split())})"
+        ) from error
+    text = metadata.get(CONFIG_METADATA_KEY)
+    if text is None:
+        return None
+
+    def refuse(why: str) -> EmbeddedConfigError:
+        return _embedded_config_error(path, why)
+
+    try:
+        raw = json.loads(text)
+    except ValueError as error:
+        raise refuse(f"is not JSON ({error})") from None
+    if not isinstance(raw, dict):
+        raise refuse(f"is a JSON {type(raw).__name__}, not a mapping")
+    lacking = [k for k in ("model", "pe", "data") if not isinstance(raw.get(k), dict)]
+    if lacking:
+        raise refuse(f"has no {', '.join(lacking)} section")
+    if _has_interpolation(raw):
+        raise refuse("holds a ${...} interpolation (a stored config is resolved)")
+    try:
+        return OmegaConf.create(raw)
+    except Exception as error:  # omegaconf's own errors for keys or values it cannot hold
+        raise refuse(f"is not a config ({' '.join(str(error).split())})") from None
+
+
+def _embedded_config_error(path: str | Path, why: str) -> EmbeddedConfigError:
+    return EmbeddedConfigError(
+        f"{path}: its embedded config (metadata {CONFIG_METADATA_KEY!r}) {why}; convert the "
+        "weights again with tools/convert_vggt_checkpoint.py, or put the run's config.yaml "
+        "beside the file"
+    )
+
+
+def _has_interpolation(value) -> bool:
+    if isinstance(value, str):
+        return "${" in value
+    if isinstance(value, dict):
+        return any(_has_interpolation(k) or _has_interpolation(v) for k, v in value.items())
+    if isinstance(value, list):
+        return any(_has_interpolation(v) for v in value)
+    return False
+
+
+def weights_config(path: str | Path) -> DictConfig:
+    """The config of the ``.safetensors`` file ``path``: the one embedded in the file
+    (:func:`embedded_config`: the config of exactly these weights, wherever the file was
+    moved), else its run's ``config.yaml`` beside it (files written before configs were
+    embedded), with :func:`stored_config`'s upgrades.
+
+    Raises:
+        MissingConfigError: neither exists; the message says how to get one.
+        EmbeddedConfigError: the embedded config is unreadable.
+    """
+    embedded = embedded_config(path)
+    if embedded is None:
+        config = RunDir.of(path).config
+        if config.is_file():
+            return stored_config(OmegaConf.load(config))
+        raise MissingConfigError(
+            f"{path}: no config for these weights (no config.yaml beside it, none embedded in "
+            "the file): pass the run directory or its model.safetensors, or convert VGGT "
+            "weights with tools/convert_vggt_checkpoint.py, which embeds the config"
+        )
+    return stored_config(embedded)
+
+
 def weights_step(weights: str | Path) -> int | None:
     """The training step of a run's ``model.safetensors`` (which does not store it): the step
     of the run's newest checkpoint (the trainer saves one at the last step), else the last
@@ -658,14 +766,15 @@ def model_file(path: str | Path) -> Path:
 def load_model(path: str | Path, overrides: Sequence[str] = ()):
     """A trained model for inference: ``(model in eval mode, config, step)``.
 
-    ``path``: a ``checkpoint-<step>.pt`` (its config is inside), a ``model.safetensors`` with
-    the run's ``config.yaml`` beside it, or a run directory (its ``model.safetensors`` if the run
-    finished, else its newest checkpoint). ``overrides`` change the stored config as
-    :func:`mvdepth.config.compose` does (``pe=none``, ``model.backbone.weights=/new/place.pth``
-    after moving files). The run's weights are loaded into a model built without its original
-    weights files (``model.safetensors`` holds every weight; a checkpoint holds the trained ones,
-    so only the frozen parts' files are read), and a randomly initialised backbone, rebuilt from
-    the run's seed, is not warned about again.
+    ``path``: a ``checkpoint-<step>.pt`` (its config is inside), a ``.safetensors`` with its
+    config embedded (a run's ``model.safetensors``, ``tools/convert_vggt_checkpoint.py``'s
+    output; step ``None``) or the run's ``config.yaml`` beside it (:func:`weights_config`), or a
+    run directory (its ``model.safetensors`` if the run finished, else its newest checkpoint).
+    ``overrides`` change the stored config as :func:`mvdepth.config.compose` does (``pe=none``,
+    ``model.backbone.weights=/new/place.pth`` after moving files). The run's weights are loaded
+    into a model built without its original weights files (``model.safetensors`` holds every
+    weight; a checkpoint holds the trained ones, so only the frozen parts' files are read), and
+    a randomly initialised backbone, rebuilt from the run's seed, is not warned about again.
     """
     from mvdepth.config import compose
     from mvdepth.model.build import load_model_weights
@@ -676,18 +785,22 @@ def load_model(path: str | Path, overrides: Sequence[str] = ()):
         state = read_checkpoint(path)
         cfg, step = stored_config(state["config"]), state["step"]
     else:
-        config = RunDir.of(path).config
-        if not config.is_file():
-            raise FileNotFoundError(f"{path}: the run's config.yaml is not beside it ({config})")
-        cfg, step = stored_config(OmegaConf.load(config)), None
-    cfg = compose(overrides, base=cfg)
-    build = cfg.copy()
-    if path.suffix != ".pt":
-        build.model.weights = None
-        build.model.backbone.weights = None
-    elif build.model.backbone.get("weights", "none") == "none":
-        build.model.backbone.weights = None
-    model = seeded_model(build)
+        cfg, step = weights_config(path), None
+    try:
+        cfg = compose(overrides, base=cfg)
+        build = cfg.copy()
+        if path.suffix != ".pt":
+            build.model.weights = None
+            build.model.backbone.weights = None
+        elif build.model.backbone.get("weights", "none") == "none":
+            build.model.backbone.weights = None
+        model = seeded_model(build)
+    except (AttributeError, KeyError, TypeError, ValueError, OmegaConfBaseException) as error:
+        if isinstance(error, UserError) or path.suffix == ".pt" or embedded_config(path) is None:
+            raise
+        # An embedded config that parsed but does not describe a model.
+        why = f"does not build a model ({type(error).__name__}: {' '.join(str(error).split())})"
+        raise _embedded_config_error(path, why) from error
     if path.suffix == ".pt":
         load_trainable_weights(model, state["model"], path)
         return model.eval(), cfg, step

@@ -6,9 +6,13 @@
 
 Keeps the aggregator (DINOv2 included) and the depth head, drops the camera/point/track heads,
 prints what it mapped and dropped, and writes atomically (a crash never leaves a partial file).
-Load the result with ``model.weights=<OUT>`` in the model config; it is also the natural
-initialisation for fine-tuning with a camera-aware PE (the attention PEs add no parameters; the
-``plucker`` ray embedding, absent from the file, starts at zero).
+The output carries the config it was built from (``pe=rope``, VGGT's; width 518; in its
+safetensors metadata, ``mvdepth.config``), so it loads on its own: ``mvdepth-predict OUT --images
+... --cameras ... --out pred/`` and ``mvdepth-eval OUT`` work on it directly (with overrides on
+top, e.g. ``data.image_width=392``). Load it with ``model.weights=<OUT>`` in a model config to
+train from it: it is the natural initialisation for fine-tuning with a camera-aware PE (the
+attention PEs add no parameters; the ``plucker`` ray embedding, absent from the file, starts at
+zero).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from mvdepth.config import compose
 from mvdepth.model import build_model
 from mvdepth.model.backbone import load_state_dict_file
 from mvdepth.model.convert import convert_vggt_state_dict
+from mvdepth.runs import config_metadata
 from mvdepth.utils.cli import one_line_errors
 from mvdepth.utils.io import save_safetensors_atomic
 
@@ -52,7 +57,8 @@ def main(argv: list[str] | None = None) -> None:
         model = build_model(cfg)
     state, report = convert_vggt_state_dict(load_state_dict_file(args.input), model)
     print(report)
-    save_safetensors_atomic(state, args.output)
+    # The config the file was built from, so that it loads without a run's config.yaml.
+    save_safetensors_atomic(state, args.output, metadata=config_metadata(cfg))
     print(f"wrote {len(state)} tensors to {args.output}")
 
 

@@ -275,7 +275,8 @@ def _nothing_evaluated(rows: list[dict]) -> str:
 def _load(path: Path, overrides: tuple[str, ...]):
     """:func:`mvdepth.runs.load_model`: an unreadable file stays a ``CorruptCheckpointError``
     (skippable), a file of another model is a ``ModelMismatchError`` (the evaluation fails), a
-    missing ``config.yaml`` an :class:`EvalInputError`."""
+    weights file without a config (no ``config.yaml`` beside it, none embedded) an
+    :class:`EvalInputError`."""
     from mvdepth import runs
 
     try:
@@ -283,7 +284,7 @@ def _load(path: Path, overrides: tuple[str, ...]):
     except FileNotFoundError as error:
         if error.errno is not None:  # a file the OS did not find: its own message names it
             raise
-        # The loader's own message, e.g. the run's config.yaml is not beside the weights.
+        # The loader's own message, e.g. a weights file without a config.
         raise EvalInputError(" ".join(str(error).split())) from error
 
 

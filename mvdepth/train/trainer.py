@@ -38,6 +38,7 @@ from mvdepth.runs import (
     RunLock,
     check_resume,
     check_run_dir,
+    config_metadata,
     drop_metrics_after,
     list_checkpoints,
     load_trainable_weights,
@@ -531,6 +532,7 @@ class Trainer:
             save_safetensors_atomic(
                 {k: v.detach().cpu().contiguous() for k, v in self.unwrapped.state_dict().items()},
                 self.run_dir.model,
+                metadata=config_metadata(self.cfg),
             )
             if self.run_dir.metrics.is_file():
                 plot_curves(self.run_dir.metrics, self.run_dir.curves)

@@ -91,12 +91,15 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     return write_bytes_atomic(path, text.encode())
 
 
-def save_safetensors_atomic(tensors: dict[str, Tensor], path: str | Path) -> None:
-    """Save ``tensors`` to ``path`` atomically (see :func:`atomic_path`)."""
+def save_safetensors_atomic(
+    tensors: dict[str, Tensor], path: str | Path, metadata: dict[str, str] | None = None
+) -> None:
+    """Save ``tensors`` to ``path`` atomically (see :func:`atomic_path`), with the text
+    ``metadata`` in the file's header if given (e.g. :func:`mvdepth.runs.config_metadata`)."""
     from safetensors.torch import save_file
 
     with atomic_path(path) as tmp:
-        save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp))
+        save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp), metadata=metadata)
 
 
 def append_jsonl(path: str | Path, rows: list[dict]) -> None:
