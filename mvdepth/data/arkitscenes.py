@@ -19,6 +19,7 @@ Units are metres.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -98,7 +99,7 @@ class ARKitScenesDataset(MultiViewDataset):
         upright: bool = True,
         max_pose_gap: float = 0.1,
         stride: int = 1,
-        **common,
+        **common: Any,
     ):
         if split not in (*FOLDS, "all"):
             raise ConfigError(

@@ -55,8 +55,10 @@ class DynamicBatchSampler(Sampler[list[tuple]]):
         views: ``(min, max)`` views per sample, inclusive (VGGT: 2-24).
         aspects: ``(min, max)`` height/width (VGGT: 0.33-1.0).
         seed: stream seed.
-        rank, world_size: this process's share of the stream (defaults from
-            ``torch.distributed`` when it is initialised).
+        rank: this process's index in the stream (default from ``torch.distributed`` when it
+            is initialised, else 0).
+        world_size: the number of processes sharing the stream (default from
+            ``torch.distributed`` when it is initialised, else 1).
     """
 
     def __init__(

@@ -12,7 +12,9 @@ units (not metric), like the camera translations.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -108,13 +110,13 @@ class CO3DDataset(MultiViewDataset):
         root,
         split="train",
         *,
-        categories=SEEN_CATEGORIES,
+        categories: str | Sequence[str] = SEEN_CATEGORIES,
         min_frames: int = 24,
         set_list: str | None = None,
         min_quality: float | None = None,
         depth_percentile: float | None = 98.0,
         use_depth_masks: bool = True,
-        **common,
+        **common: Any,
     ):
         root_path = Path(root) if root is not None else None
         if categories == "all" and root_path is not None and root_path.is_dir():

@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -59,7 +60,7 @@ class MegaSynthDataset(MultiViewDataset):
         *,
         opaque_only: bool = False,
         principal_point_offset: float = -0.5,
-        **common,
+        **common: Any,
     ):
         self.opaque_only = opaque_only
         self.principal_point_offset = principal_point_offset

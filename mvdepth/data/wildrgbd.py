@@ -13,6 +13,7 @@ whether those lists' scenes were left out: ``train_on_val_lists=True`` trains on
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -49,7 +50,7 @@ class WildRGBDDataset(MultiViewDataset):
         max_depth: float | None = None,
         object_only: bool = False,
         train_on_val_lists: bool = False,
-        **common,
+        **common: Any,
     ):
         if split == "test":
             raise ValueError("WildRGB-D has train and val splits, not test")

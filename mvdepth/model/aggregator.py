@@ -25,8 +25,12 @@ class Aggregator(nn.Module):
 
     Args:
         patch_embed: the (frozen) backbone producing patch tokens of width ``embed_dim``.
-        embed_dim, depth, num_heads, mlp_ratio, init_values, qk_norm: block hyper-parameters;
-            ``depth`` blocks of each kind.
+        embed_dim: token width of the blocks.
+        depth: blocks of each kind (frame and global).
+        num_heads: attention heads per block.
+        mlp_ratio: MLP hidden width over ``embed_dim``.
+        init_values: LayerScale's initial value.
+        qk_norm: normalise queries and keys per head (VGGT: on).
         num_register_tokens: register tokens per frame.
         aa_order: order of the attention kinds inside one step, e.g. ``("frame", "global")``.
         aa_block_size: consecutive blocks of one kind per step.

@@ -131,7 +131,7 @@ class DinoBackbone(nn.Module):
         weights: str | Path | None = "none",
         img_size: int = 518,
         trainable: str = "none",
-        **overrides,
+        **overrides: int,
     ):
         super().__init__()
         if trainable not in TRAINABLE:

@@ -135,7 +135,9 @@ class DPTHead(nn.Module):
             nn.Conv2d(32, 2, kernel_size=1),
         )
 
-    def forward(self, layers: dict[int, Tensor], image_size: tuple[int, int], patch_start: int):
+    def forward(
+        self, layers: dict[int, Tensor], image_size: tuple[int, int], patch_start: int
+    ) -> tuple[Tensor, Tensor]:
         """Decode depth and confidence.
 
         Args:

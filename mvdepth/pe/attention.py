@@ -341,7 +341,9 @@ class PEContext:
         """Global attention over all frames.
 
         Args:
-            q, k, v: ``(B, heads, S * T, D)``, tokens frame-major.
+            q: ``(B, heads, S * T, D)`` queries, tokens frame-major.
+            k: keys, shaped as ``q``.
+            v: values, shaped as ``q``.
 
         Returns:
             ``(B, heads, S * T, D)`` in ``q``'s dtype.
@@ -352,8 +354,10 @@ class PEContext:
         """Attention inside each frame (VGGT's frame blocks).
 
         Args:
-            q, k, v: ``(B * S, heads, T, D)``, one frame per row, frames of a batch element
+            q: ``(B * S, heads, T, D)`` queries, one frame per row, frames of a batch element
                 consecutive.
+            k: keys, shaped as ``q``.
+            v: values, shaped as ``q``.
 
         With per-frame cameras all tokens of a row share one camera, so camera parts that
         cancel exactly (:attr:`EncodingSpec.camera_cancels_within_frame`) are skipped and RoPE
@@ -489,8 +493,10 @@ def multiview_attention(
     """Scaled dot-product attention over ``S`` frames with a camera-aware positional encoding.
 
     Args:
-        q, k, v: ``(B, heads, S * T, D)`` with ``T = num_special_tokens + h * w``; frame-major,
-            inside a frame the special tokens first, then the patches row-major.
+        q: ``(B, heads, S * T, D)`` queries with ``T = num_special_tokens + h * w``;
+            frame-major, inside a frame the special tokens first, then the patches row-major.
+        k: keys, shaped as ``q``.
+        v: values, shaped as ``q``.
         encoding: preset name (:data:`mvdepth.pe.ENCODINGS`), ``{"qk": ..., "vo": ...}`` or spec.
         viewmats: ``(B, S, 4, 4)`` world-to-camera, OpenCV axes (``None`` for ``rope``/``none``).
         intrinsics: ``(B, S, 3, 3)`` pixels of an image of size ``image_size = (H, W)``.

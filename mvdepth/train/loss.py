@@ -35,7 +35,8 @@ def gradient_loss(
     ``gamma * grad * c - alpha * log c`` (``c`` of the pair's first pixel, as VGGT).
 
     Args:
-        prediction, target: ``(N, H, W)``.
+        prediction: ``(N, H, W)`` predicted depth.
+        target: ``(N, H, W)`` true depth.
         mask: ``(N, H, W)`` bool.
         confidence: optional ``(N, H, W)``, > 0.
     """
@@ -73,7 +74,8 @@ class DepthLoss:
     """``l1_weight * L1 + gradient_weight * gradient`` on valid pixels (see the module docstring).
 
     Args:
-        l1_weight, gradient_weight: term weights.
+        l1_weight: weight of the L1 term.
+        gradient_weight: weight of the gradient term.
         scales: gradient-loss scales (VGGT: 4).
         confidence: VGGT's confidence-weighted variant (``gamma``, ``alpha``); the plain L1 is
             then added as VGGT does.
