@@ -34,7 +34,7 @@ NAMES = [f"view_{i:03d}.png" for i in range(VIEWS)]
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
-    """``tools/export_sample.py --colmap``: 3 views of the synthetic val scene 0 at 84x112."""
+    """``tools/export_sample.py --colmap``: 3 views of the synthetic test scene 0 at 84x112."""
     root = tmp_path_factory.mktemp("sample") / "project"
     command = [
         sys.executable, str(test_export.ROOT / "tools" / "export_sample.py"), "--colmap",
@@ -47,8 +47,9 @@ def sample(tmp_path_factory):
 
 
 def scene():
-    """The geometry behind the sample (as the tool builds the dataset)."""
-    return build_dataset("synthetic", None, "val", num_views=VIEWS, image_size=SIZE).scene(0)
+    """The geometry behind the sample (as the tool builds the dataset: the held-out test split,
+    not the val split training validates on)."""
+    return build_dataset("synthetic", None, "test", num_views=VIEWS, image_size=SIZE).scene(0)
 
 
 def unproject(camera, depth: np.ndarray, pixels: np.ndarray) -> np.ndarray:
@@ -213,3 +214,29 @@ def test_thin_cloud_keeps_a_fixed_random_subset():
     help_text = " ".join(help_text.split())
     assert "--max-points" in help_text and "default 200,000; 0: no cap" in help_text
     assert "<project>/images" in help_text and "--depth-gt" in help_text
+
+
+def test_the_sample_can_follow_one_trajectory(tmp_path):
+    """--trajectory picks the synthetic camera path (the quick start's sample is an orbit, as
+    its training scenes are); another dataset refuses it in one line."""
+    tool = str(test_export.ROOT / "tools" / "export_sample.py")
+    common = ["--views", "2", "--size", "28", "42", "--trajectory", "orbit"]
+    out = subprocess.run(
+        [sys.executable, tool, "--colmap", str(tmp_path / "orbit"), *common],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    expected = build_dataset(
+        "synthetic", None, "test", num_views=2, image_size=(28, 42), trajectory="orbit"
+    )[0]
+    assert out.stdout.startswith(f"{expected['scene']}:") and expected["scene"].endswith("-orbit")
+    depth = np.load(tmp_path / "orbit" / "depth" / "view_000.png.npy")
+    truth = expected["depths"][0].numpy() * expected["scale"]
+    assert np.allclose(depth[depth > 0], truth[depth > 0], rtol=1e-5)
+    refused = subprocess.run(
+        [sys.executable, tool, "--dataset", "co3d", "--root", str(tmp_path), "--colmap",
+         str(tmp_path / "x"), "--trajectory", "orbit"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert refused.returncode == 2 and "--trajectory is for --dataset synthetic" in refused.stderr
+    assert not (tmp_path / "x").exists()

@@ -10,7 +10,9 @@ python tools/export_sample.py --colmap sample/     # the synthetic scene as a us
 OUT/sparse/0/{cameras,images,points3D}.txt (a COLMAP text model: PINHOLE cameras, the poses in
 the dataset's world frame and units, and real 3D points of the scene sampled from the true
 depth, without tracks) and the ground truth OUT/depth/<name>.npy (float32 z-depth in the
-cameras' units, 0 where no surface), the folder mvdepth-predict --depth-gt reads:
+cameras' units, 0 where no surface), the folder mvdepth-predict --depth-gt reads. The scene
+comes from the test split unless --split says otherwise: training validates on the val split,
+so the sample is a scene no run was tuned on.
 
 mvdepth-predict RUN --images sample/images --cameras sample/sparse/0 --out pred/ \\
     --depth-gt sample/depth
@@ -25,6 +27,7 @@ import cv2
 import numpy as np
 
 from mvdepth.data import DATASETS, build_dataset
+from mvdepth.data.synthetic import TRAJECTORIES
 from mvdepth.export.cameras import PosedImage, write_colmap_text
 from mvdepth.export.pointcloud import export_cloud, sample_cloud
 from mvdepth.geometry import denormalize_extrinsics
@@ -83,7 +86,14 @@ def main() -> None:
     )
     parser.add_argument("--dataset", choices=DATASETS, default="synthetic")
     parser.add_argument("--root", help="dataset root (not for synthetic)")
-    parser.add_argument("--split", default="val", choices=("train", "val", "test", "all"))
+    parser.add_argument(
+        "--split", choices=("train", "val", "test", "all"),
+        help="default: test with --colmap (a scene no training run validates on), else val",
+    )  # fmt: skip
+    parser.add_argument(
+        "--trajectory", choices=(*TRAJECTORIES, "mixed"),
+        help="synthetic only: the camera path (default: mixed, one mode drawn per scene)",
+    )  # fmt: skip
     parser.add_argument("--index", type=int, default=0)
     parser.add_argument("--views", type=int, default=4)
     parser.add_argument("--size", type=int, nargs=2, default=(392, 518), metavar=("H", "W"))
@@ -96,9 +106,14 @@ def main() -> None:
     args = parser.parse_args()
     if args.out is None and args.colmap is None:
         parser.error("give --out, --colmap or both")
+    if args.trajectory is not None and args.dataset != "synthetic":
+        parser.error(f"--trajectory is for --dataset synthetic, not {args.dataset}")
+    options = {} if args.trajectory is None else {"trajectory": args.trajectory}
+    split = args.split or ("test" if args.colmap is not None else "val")
     dataset = build_dataset(
-        args.dataset, args.root, args.split, num_views=args.views, image_size=tuple(args.size)
-    )
+        args.dataset, args.root, split, num_views=args.views, image_size=tuple(args.size),
+        **options,
+    )  # fmt: skip
     item = dataset[args.index]
     extrinsics = denormalize_extrinsics(
         item["extrinsics"].double(), item["reference_extrinsics"], item["scale"]
