@@ -340,9 +340,9 @@ def test_camera_pe_without_cameras_fails_at_start(tmp_path):
 
 
 def test_cli_runs_the_demo_for_a_few_steps(tmp_path):
-    """The README's main command (the installed console script), shortened."""
-    readme = (ROOT / "README.md").read_text()
-    assert "```bash\n.venv/bin/mvdepth-train experiment=demo\n```" in readme
+    """The training page's main command (the installed console script), shortened."""
+    page = (ROOT / "docs" / "training.md").read_text()
+    assert "```bash\n.venv/bin/mvdepth-train experiment=demo\n```" in page
     command = [
         str(Path(sys.executable).parent / "mvdepth-train"), "experiment=demo",
         f"run_dir={tmp_path}",

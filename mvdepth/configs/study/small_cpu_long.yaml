@@ -1,7 +1,8 @@
 # The small CPU study at 3x the first proxy's 800 steps: 2,400 steps with the learning rate
 # decaying over the last 90 % (as study_small's 1,300), the length at which the proxy starts to
 # take the shape from the images and not only the scale from the cameras' turn
-# (docs/study-small-cpu.md, "What the runs learn at 800 steps" and "small_cpu_long"). Beyond
+# (docs/study-small-cpu-history.md, "What the runs learn at 800 steps"; docs/study-small-cpu.md,
+# "small_cpu_long"). Beyond
 # small_cpu's 6-minute budget: about 20 minutes per run on a 2-core 2.0 GHz Xeon, two at a time.
 #   python tools/study.py small_cpu_long --jobs 2 threads_per_run=1
 experiment: study_small
