@@ -43,6 +43,7 @@ nav:
       - Layout: layout.md
   - Studies:
       - The PE study: study.md
+      - "Study protocol (pre-registered)": study-protocol.md
       - Small CPU study: study-small-cpu.md
       - "Small CPU study: history": study-small-cpu-history.md
       - Ray-space study: study-ray-space.md
