@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 from mvdepth.config import data_entries, options_of
 from mvdepth.data import build_dataset, collate_views
 from mvdepth.data.index import BadSample
+from mvdepth.errors import ConfigError
 from mvdepth.metrics import METRICS, Alignment, MetricMeans, depth_metrics
 
 UNITS = ("normalised", "dataset")
@@ -25,26 +26,70 @@ UNITS = ("normalised", "dataset")
 normalisation with each sample's ``scale``."""
 
 
-def build_val_sets(cfg: DictConfig, items: int | None = None) -> dict[str, tuple]:
+SPLITS = ("val", "test")
+"""What :func:`build_val_sets` can build for each configured ``data.val`` entry: its ``val``
+split (curves, tuning) or the same dataset's held-out ``test`` split (docs/study-protocol.md)."""
+
+TEST_ITEMS = 256
+"""Samples of a synthetic ``test`` set (docs/study-protocol.md, "Data sets"); ``items`` caps it.
+A real dataset's ``test`` set is its whole test fold (``datasets/<name>/test.json``, or
+CO3D's own set lists with ``set_list``)."""
+
+NO_TEST_FOLD = {
+    "arkitscenes": "its official folds are Training and Validation only",
+    "wildrgbd": "its lists define train and val scenes only",
+}
+"""The datasets whose loaders have no ``test`` split, and why."""
+
+
+class NoTestFoldError(ConfigError):
+    """A ``test`` split was asked of a dataset without one (:data:`NO_TEST_FOLD`)."""
+
+
+def build_val_sets(
+    cfg: DictConfig, items: int | None = None, split: str = "val"
+) -> dict[str, tuple]:
     """``{label: (dataset, number of samples)}`` from ``cfg.data.val``; ``items`` caps each.
 
     Each set is built with its entry's ``seed`` (default 0), never the run's: every run of a
-    study is validated on the same samples."""
+    study is validated on the same samples. ``split="test"`` builds each entry's dataset on its
+    ``test`` split instead, with the entry's ``num_views``, ``image_size``, ``seed`` and
+    ``options`` but not its ``items`` (a validation size): :data:`TEST_ITEMS` samples of
+    ``synthetic``, a real dataset's whole test fold. Raises :class:`NoTestFoldError` naming the
+    first entry of a dataset without one (:data:`NO_TEST_FOLD`) before any set is built."""
+    if split not in SPLITS:
+        raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
+    entries = data_entries(cfg, "val")
+    if split == "test":
+        for i, entry in enumerate(entries):
+            if entry.name in NO_TEST_FOLD:
+                raise NoTestFoldError(
+                    f"data.val.{i} ({entry.label or entry.name}): {entry.name} has no test "
+                    f"fold ({NO_TEST_FOLD[entry.name]})"
+                )
     out = {}
-    for entry in data_entries(cfg, "val"):
+    for entry in entries:
         options = options_of(entry)
         size = tuple(entry.image_size or (cfg.data.image_width, cfg.data.image_width))
         # The same validation samples for every run: not the training seed (which would
         # change the procedural scenes and sampled frames, and the 3-seed comparison with them).
         dataset = build_dataset(
-            entry.name, entry.root, "val", num_views=int(entry.num_views),
+            entry.name, entry.root, split, num_views=int(entry.num_views),
             image_size=size, seed=int(entry.seed), centres=cfg.data.centres, **options,
         )  # fmt: skip
         count = len(dataset)
-        for limit in (entry["items"], items):
+        limits = (entry["items"], items) if split == "val" else (_test_items(entry), items)
+        for limit in limits:
             count = count if limit is None else min(int(limit), count)
         out[entry.label or entry.name] = (dataset, count)
     return out
+
+
+def _test_items(entry) -> int | None:
+    """The size of an entry's ``test`` set before ``items``: :data:`TEST_ITEMS` for
+    ``synthetic`` (whose length is its ``length`` option otherwise), the whole fold (``None``)
+    of a real dataset."""
+    return TEST_ITEMS if entry.name == "synthetic" else None
 
 
 def predict_each(

@@ -88,7 +88,7 @@ class MultiViewDataset(Dataset):
         sampling: ``random`` (VGGT), ``window`` (nearby frames) or ``overlap`` (the paper's).
         split_file: a split file with fixed scenes (and frames); by default
             ``<splits_dir>/<name>/<split>.json`` when it exists. For ``train``, the scenes of
-            ``<splits_dir>/<name>/val.json`` are held out.
+            ``<splits_dir>/<name>/val.json`` and ``test.json`` are held out.
         splits_dir: folder of the split files (default: the project's ``datasets/``).
         augment: colour jitter and crop-scale augmentation (default: on for ``train``).
         color_jitter: the jitter to apply (default :class:`ColorJitter`'s VGGT settings; its
@@ -271,9 +271,10 @@ class MultiViewDataset(Dataset):
                 "pass split_file="
             )
         held_out: set[str] = set()
-        val_file = self.splits_dir / self.name / "val.json"
-        if self.split == "train" and val_file.exists():
-            held_out = {s["scene"] for s in read_split_file(val_file)["scenes"]}
+        for fold in ("val", "test"):  # a test fold is never trained on either
+            fold_file = self.splits_dir / self.name / f"{fold}.json"
+            if self.split == "train" and fold_file.exists():
+                held_out |= {s["scene"] for s in read_split_file(fold_file)["scenes"]}
         keep = [
             i
             for i in range(len(index))

@@ -3,7 +3,7 @@
 A split file is JSON: ``{"dataset", "split", "seed", "num_views", "sampling", "scenes":
 [{"scene": id, "frames": [frame ids] | null}, ...]}``. ``frames: null`` leaves the choice to
 the loader (deterministic by seed and position). Loaders read ``datasets/<name>/<split>.json``
-by default and hold the ``val`` scenes out of ``train``.
+by default and hold the ``val`` and ``test`` scenes out of ``train``.
 """
 
 from __future__ import annotations

@@ -3,11 +3,20 @@
 mvdepth-eval runs/demo/dppe_dual-seed0                      # every checkpoint of a run
 mvdepth-eval runs/demo/dppe_dual-seed0/model.safetensors    # one model
 mvdepth-eval RUN --alignment median --max-depth 10 data.val.0.items=8
+mvdepth-eval RUN/model.safetensors --split test             # the held-out test sets, once
 
 Writes ``results.jsonl`` (one row per file, set and units; re-running resumes and replaces a
-row, never repeats it) and ``results.md|csv|json`` into ``--out`` (default ``<run>/eval``); one
-evaluation at a time per ``--out``. A user error (a missing path, ``--items 0``, a bad override,
-weights of another model size, every file unreadable, no sample evaluated, a full disk) ends
+row, never repeats it) and ``results.md|csv|json`` into ``--out`` (default ``<run>/eval``, with
+``--split test`` ``<run>/eval-test``); one evaluation at a time per ``--out``.
+
+``--split test`` reads each configured validation set's dataset on its held-out ``test`` split
+instead: same views, image size and options; 256 samples of ``synthetic`` and a real dataset's
+whole test fold (``data.val.<i>.items`` is a validation size and does not apply; ``--items``
+caps). ARKitScenes and WildRGB-D have no test fold and are refused. Every row (``split``) and
+table (a column, "test split" in the Markdown titles) names its split.
+
+A user error (a missing path, ``--items 0``, a bad override, weights of another model size,
+every file unreadable, no sample evaluated, a dataset without a test fold, a full disk) ends
 with one line ``mvdepth-eval: <message>`` and exit status 2; an unreadable checkpoint among
 others is skipped with a warning.
 """
@@ -18,11 +27,11 @@ import argparse
 import math
 from pathlib import Path
 
-from mvdepth.eval.evaluate import EvalInputError, evaluate_checkpoints, markdown_tables
+from mvdepth.eval.evaluate import EvalInputError, eval_dir, evaluate_checkpoints, markdown_tables
 from mvdepth.metrics import ALIGNMENTS
 from mvdepth.runs import RunDir
 from mvdepth.utils.cli import one_line_errors
-from mvdepth.validation import UNITS
+from mvdepth.validation import SPLITS, UNITS
 
 PROG = "mvdepth-eval"
 
@@ -83,7 +92,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("path", type=Path, help="a checkpoint, model.safetensors or run directory")
     parser.add_argument("overrides", nargs="*", help="config changes, e.g. data.val.0.items=8")
-    parser.add_argument("--out", type=Path, help="output folder (default: <run dir>/eval)")
+    parser.add_argument(
+        "--out", type=Path, help="output folder (default: <run dir>/eval, eval-test for test)"
+    )
+    parser.add_argument(
+        "--split", choices=SPLITS, default="val",
+        help="val: the configured validation sets; test: the same datasets' test splits",
+    )  # fmt: skip
     parser.add_argument("--alignment", choices=ALIGNMENTS, default="none")
     parser.add_argument(
         "--max-depth", type=positive_float, help="ignore targets beyond (table units; > 0)"
@@ -101,10 +116,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_intermixed_args(argv)
     _check_device(parser, args.device)
     checkpoints = checkpoints_of(args.path)
-    out = args.out or RunDir.of(args.path).eval
+    out = args.out or eval_dir(args.path, args.split)
     rows = evaluate_checkpoints(
         checkpoints, out, overrides=tuple(args.overrides), alignment=args.alignment,
         max_depth=args.max_depth, items=args.items, units=tuple(args.units), device=args.device,
+        split=args.split,
     )  # fmt: skip
     print(markdown_tables(rows))
     print(f"tables: {out}/results.md, results.csv, results.json")

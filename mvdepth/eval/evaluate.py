@@ -1,7 +1,10 @@
 """A run's checkpoints on its validation sets, into tables (``mvdepth-eval``).
 
 The validation sets are the configured ``data.val`` entries (:mod:`mvdepth.validation`: fixed
-scenes and frames from the split files), so results are deterministic. Results go to
+scenes and frames from the split files), so results are deterministic. With ``split="test"``
+each entry's dataset is read on its held-out ``test`` split instead (256 samples of
+``synthetic``, :data:`~mvdepth.validation.TEST_ITEMS`; a real dataset's test fold), into its own
+folder by default (:func:`eval_dir`: ``<run>/eval-test``). Results go to
 ``<out>/results.jsonl`` one row per (checkpoint, dataset, units) as they are computed: a long
 list of checkpoints resumes where it stopped, and rows computed with other settings are kept
 apart. ``results.md``, ``results.csv`` and ``results.json`` are rewritten from all rows.
@@ -9,11 +12,14 @@ apart. ``results.md``, ``results.csv`` and ``results.json`` are rewritten from a
 Guarantees (the failure behaviour):
 
 - A row is identified by the evaluated file (its resolved path and
-  :func:`mvdepth.runs.file_fingerprint`), the dataset, the units and the settings (alignment,
-  depth cap, items, config overrides): a re-evaluation replaces its own rows, never adds a
-  second copy, and ``results.jsonl`` is rewritten without duplicates. One evaluation at a time
-  writes an ``out`` folder (an OS lock on ``<out>/.lock``); a second refuses at once, naming the
-  holder.
+  :func:`mvdepth.runs.file_fingerprint`), the dataset, the units and the settings (split,
+  alignment, depth cap, items, config overrides): a re-evaluation replaces its own rows, never
+  adds a second copy, and ``results.jsonl`` is rewritten without duplicates. One evaluation at
+  a time writes an ``out`` folder (an OS lock on ``<out>/.lock``); a second refuses at once,
+  naming the holder.
+- Every row names its ``split`` (``val`` or ``test``; rows written before the key existed read
+  as ``val``), and so do the tables (a ``split`` column, "test split" in the Markdown titles):
+  a test row is never shown as a validation row, and rows of both splits coexist.
 - A ``model.safetensors`` row is shown as its run's last checkpoint ("= final weights") only
   when the file holds, tensor for tensor, that checkpoint's trained weights (compared when the
   file is evaluated, recorded in its rows as ``final_check``).
@@ -41,7 +47,13 @@ from mvdepth.errors import UserError
 from mvdepth.metrics import ALIGNMENTS, METRICS, Alignment
 from mvdepth.utils.io import append_jsonl, read_jsonl, write_text_atomic
 from mvdepth.utils.markdown import markdown_table
-from mvdepth.validation import UNITS, build_val_sets, evaluate_dataset
+from mvdepth.validation import (
+    SPLITS,
+    UNITS,
+    NoTestFoldError,
+    build_val_sets,
+    evaluate_dataset,
+)
 
 
 class EvalInputError(UserError, ValueError):
@@ -61,12 +73,28 @@ class EvalLockedError(UserError, RuntimeError):
 
 
 def _settings(
-    alignment: str, max_depth: float | None, items: int | None, overrides: tuple[str, ...]
+    alignment: str,
+    max_depth: float | None,
+    items: int | None,
+    overrides: tuple[str, ...],
+    split: str = "val",
 ) -> dict:
     settings = {"alignment": alignment, "max_depth": max_depth, "items": items}
     if overrides:  # rows without overrides keep the key set they always had
         settings["overrides"] = list(overrides)
+    if split != "val":  # so do validation rows: their rows from before the split resume
+        settings["split"] = split
     return settings
+
+
+def eval_dir(path: str | Path, split: str = "val") -> Path:
+    """The default output folder of an evaluation of ``path`` (a run directory, a checkpoint or
+    a run's ``model.safetensors``) on ``split``: ``<run>/eval`` for ``val``, ``<run>/eval-test``
+    for ``test`` (the two never share a lock, a ``results.jsonl`` or a table)."""
+    from mvdepth.runs import RunDir
+
+    folder = RunDir.of(path).eval
+    return folder if split == "val" else folder.with_name(f"{folder.name}-{split}")
 
 
 def check_settings(
@@ -75,11 +103,15 @@ def check_settings(
     max_depth: float | None = None,
     items: int | None = None,
     units: Sequence[str] = UNITS,
+    split: str = "val",
 ) -> None:
     """Raise :class:`EvalInputError` naming the setting unless ``items`` is ``None`` or an
     integer >= 1, ``max_depth`` ``None`` or a finite number > 0, ``units`` a non-empty subset of
-    :data:`~mvdepth.validation.UNITS` and ``alignment`` one of the alignments (each of the
-    others would evaluate nothing, or everything as NaN)."""
+    :data:`~mvdepth.validation.UNITS`, ``alignment`` one of the alignments and ``split`` one of
+    :data:`~mvdepth.validation.SPLITS` (each of the others would evaluate nothing, or everything
+    as NaN)."""
+    if split not in SPLITS:
+        raise EvalInputError(f"split must be one of {SPLITS}, got {split!r}")
     if items is not None and (isinstance(items, bool) or not isinstance(items, int) or items < 1):
         raise EvalInputError(
             f"items must be an integer >= 1 (or None for every sample), got {items!r}"
@@ -101,7 +133,7 @@ def check_settings(
 
 def evaluate_checkpoints(
     checkpoints: list[Path],
-    out: str | Path,
+    out: str | Path | None = None,
     *,
     overrides: tuple[str, ...] = (),
     alignment: Alignment = "none",
@@ -109,33 +141,43 @@ def evaluate_checkpoints(
     items: int | None = None,
     units: tuple[str, ...] = UNITS,
     device: str | None = None,
+    split: str = "val",
 ) -> list[dict]:
-    """Evaluate each checkpoint on its run's validation sets; returns the result rows of these
-    files with these settings (one per file, dataset and units).
+    """Evaluate each checkpoint on its run's validation sets (``split="val"``) or on the same
+    datasets' ``test`` splits (``split="test"``, :func:`mvdepth.validation.build_val_sets`);
+    returns the result rows of these files with these settings (one per file, dataset and
+    units: ``checkpoint``, ``step``, ``split``, ``dataset``, ``units``, ``samples``, the
+    metrics). ``out``: default :func:`eval_dir` of the first file and ``split``.
+
+    The study's test endpoint of one run, say::
+
+        rows = evaluate_checkpoints([run / "model.safetensors"], split="test")
+        l1 = {r["dataset"]: r["l1"] for r in rows if r["units"] == "normalised"}
 
     Rows already in ``out/results.jsonl`` for the same file content
-    (:func:`mvdepth.runs.file_fingerprint`) and settings (alignment, depth cap, items, config
-    overrides) are not recomputed (resume), except rows of no evaluated sample; anything else
-    is. The tables are rewritten at the end from the rows of the files as they are now.
+    (:func:`mvdepth.runs.file_fingerprint`) and settings (split, alignment, depth cap, items,
+    config overrides) are not recomputed (resume), except rows of no evaluated sample; anything
+    else is. The tables are rewritten at the end from the rows of the files as they are now.
 
     Raises (all :class:`~mvdepth.errors.UserError`): :class:`EvalInputError` for bad settings,
-    a missing file or when every file failed to load (an unreadable one among others is skipped
-    with a warning); ``ModelMismatchError`` for a file of another model;
+    a missing file, a ``test`` split of a dataset without one (naming it) or when every file
+    failed to load (an unreadable one among others is skipped with a warning);
+    ``ModelMismatchError`` for a file of another model;
     :class:`NothingEvaluatedError` when no sample was evaluated; :class:`EvalLockedError` while
     another evaluation writes ``out``; ``ConfigError`` for bad overrides.
     """
-    check_settings(alignment=alignment, max_depth=max_depth, items=items, units=units)
+    check_settings(alignment=alignment, max_depth=max_depth, items=items, units=units, split=split)
     files = list(dict.fromkeys(Path(c).resolve() for c in checkpoints))  # one row set per file
     if not files:
         raise EvalInputError("no checkpoint or weights file to evaluate")
     for path in files:
         if not path.is_file():
             raise EvalInputError(f"{path}: no such checkpoint or weights file")
-    out = Path(out)
+    out = eval_dir(files[0], split) if out is None else Path(out)
     with _locked(out):
         return _evaluate(
             files, out, overrides=tuple(overrides), alignment=alignment, max_depth=max_depth,
-            items=items, units=tuple(units), device=device,
+            items=items, units=tuple(units), device=device, split=split,
         )  # fmt: skip
 
 
@@ -171,12 +213,13 @@ def _evaluate(
     items: int | None,
     units: tuple[str, ...],
     device: str | None,
+    split: str = "val",
 ) -> list[dict]:
     """:func:`evaluate_checkpoints` on resolved, existing ``files`` while holding ``out``."""
     from mvdepth.runs import CorruptCheckpointError, file_fingerprint
 
     results = out / "results.jsonl"
-    settings = _settings(alignment, max_depth, items, overrides)
+    settings = _settings(alignment, max_depth, items, overrides, split)
     fingerprints = {str(f): file_fingerprint(f) for f in files}
     stored = _read_rows(results)
 
@@ -213,7 +256,10 @@ def _evaluate(
         # the comparison recorded in the rows.
         final_check = final_weights_check(path) if path.suffix == ".safetensors" else None
         model = model.to(device)
-        val_sets = build_val_sets(cfg, items)
+        try:
+            val_sets = build_val_sets(cfg, items, split)
+        except NoTestFoldError as error:
+            raise EvalInputError(f"{path}: {error}; --split test cannot evaluate it") from None
         if not val_sets:
             raise EvalInputError(f"{path}: its config has no data.val sets to evaluate")
         mean_depth = _mean_depth(path)  # one read per checkpoint, not per set
@@ -231,6 +277,7 @@ def _evaluate(
                     "checkpoint": key,
                     "step": step,
                     "pe": cfg.pe.name,
+                    "split": split,
                     "dataset": name,
                     "units": unit,
                     "samples": means[unit].count,
@@ -244,7 +291,7 @@ def _evaluate(
                 for unit in missing
             ]
             _append(results, rows, stored)
-        marker = {"checkpoint": key, "complete": True, "settings": settings,
+        marker = {"checkpoint": key, "complete": True, "split": split, "settings": settings,
                   "fingerprint": fingerprints[key]}  # fmt: skip
         _append(results, [marker], stored)
     if len(failed) == len(files):
@@ -254,19 +301,20 @@ def _evaluate(
     _compact(results, stored)
     rows = [r for r in stored.values() if current(r) and "dataset" in r and r["units"] in units]
     if not any(r.get("samples") for r in rows):
-        raise NothingEvaluatedError(_nothing_evaluated(rows))
+        raise NothingEvaluatedError(_nothing_evaluated(rows, split))
     write_tables(rows, out)
     return rows
 
 
-def _nothing_evaluated(rows: list[dict]) -> str:
+def _nothing_evaluated(rows: list[dict], split: str = "val") -> str:
     """The message of :class:`NothingEvaluatedError`: each set with its ``0 of N``."""
     sets = {}
     for row in rows:
         sets.setdefault(row["dataset"], _samples(row))
     listed = ", ".join(f"{name}: {samples} samples" for name, samples in sorted(sets.items()))
+    which = "validation set" if split == "val" else f"{split} set"
     return (
-        "no sample was evaluated: every validation set is empty or unreadable "
+        f"no sample was evaluated: every {which} is empty or unreadable "
         f"({listed or 'no set'}); check the sets' data (data.val.<i>.root), their items "
         "(data.val.<i>.items, --items) and --max-depth"
     )
@@ -367,13 +415,15 @@ def _identity(row: dict) -> str:
 def _read_rows(path: Path) -> dict[str, dict]:
     """The rows of ``path`` by :func:`_identity`, in file order, the last of each identity
     kept (a re-evaluation replaces its rows); paths resolved (relative ones of older rows
-    against the working directory), lines that are not JSON objects dropped."""
+    against the working directory), rows from before the ``split`` key given ``"val"`` (the
+    only split then), lines that are not JSON objects dropped."""
     rows: dict[str, dict] = {}
     for row in read_jsonl(path):
         if not isinstance(row, dict):
             continue
         if isinstance(row.get("checkpoint"), str):
             row["checkpoint"] = str(Path(row["checkpoint"]).resolve())
+            row.setdefault("split", "val")
         rows.pop(identity := _identity(row), None)  # the newest copy goes last
         rows[identity] = row
     return rows
@@ -401,7 +451,8 @@ def _compact(path: Path, stored: dict[str, dict]) -> None:
 
 
 COLUMNS = (
-    "checkpoint", "step", "pe", "dataset", "units", "samples", "empty_samples", "excluded_samples",
+    "checkpoint", "step", "pe", "split", "dataset", "units", "samples", "empty_samples",
+    "excluded_samples",
 ) + METRICS  # fmt: skip
 
 
@@ -416,20 +467,28 @@ BASELINE = "predicting the training mean depth"
 
 
 def markdown_tables(rows: list[dict]) -> str:
-    """One Markdown table per (dataset, units): a row per checkpoint, a column per metric, and
+    """One Markdown table per (split, dataset, units), validation first: a row per checkpoint,
+    a column per metric, and
     at the normalised scale a last row for :data:`BASELINE` (the last checkpoint's, whose
     training statistics are the run's). A ``model.safetensors`` whose rows record that it holds
     the trained weights of a checkpoint in the table (``final_check``,
     :func:`final_weights_check`: compared by content, same fingerprint and step) is shown as
     that checkpoint's row, "(= final weights)"; otherwise both rows are shown."""
     parts = []
-    for dataset, unit in sorted({(r["dataset"], r["units"]) for r in rows}):
+    groups = {(_split(r) != "val", _split(r), r["dataset"], r["units"]) for r in rows}
+    for _, split, dataset, unit in sorted(groups):
         group = sorted(
-            (r for r in rows if r["dataset"] == dataset and r["units"] == unit),
+            (
+                r
+                for r in rows
+                if _split(r) == split and r["dataset"] == dataset and r["units"] == unit
+            ),
             key=lambda r: (r["step"] is None, r["step"] or 0, r["checkpoint"]),
         )
         group, finals = _merge_final_weights(group)
         scale = "normalised scale" if unit == "normalised" else "dataset units"
+        if split != "val":  # validation titles are as they always were
+            scale += f", {split} split"
         cells = [
             [_format(c) for c in (_label(r, finals), r["step"], _samples(r))]
             + [_format(r[m]) for m in METRICS]
@@ -445,6 +504,11 @@ def markdown_tables(rows: list[dict]) -> str:
         header = ("checkpoint", "step", "samples") + METRICS
         parts += [f"### {dataset} ({scale})\n", markdown_table(header, cells), ""]
     return "\n".join(parts)
+
+
+def _split(row: dict) -> str:
+    """A row's split: ``val`` for rows from before the key."""
+    return row.get("split", "val")
 
 
 def _samples(row: dict) -> str:
@@ -481,7 +545,13 @@ def _label(row: dict, finals: set[str]) -> str:
 
 def write_tables(rows: list[dict], out: Path) -> None:
     """``results.md``, ``results.csv`` and ``results.json`` in ``out`` (each written atomically)."""
-    rows = sorted(rows, key=lambda r: (r["dataset"], r["units"], r["step"] or 0, r["checkpoint"]))
+    rows = sorted(
+        ({"split": _split(r), **r} for r in rows),
+        key=lambda r: (
+            r["split"] != "val", r["split"], r["dataset"], r["units"], r["step"] or 0,
+            r["checkpoint"],
+        ),
+    )  # fmt: skip
     write_text_atomic(out / "results.md", markdown_tables(rows))
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=COLUMNS, extrasaction="ignore")
