@@ -92,14 +92,18 @@ def test_comparison_table_by_hand():
         f"| prope | 2 | 0.6000 ± {np.std([0.7, 0.5], ddof=1):.4f} | 0.6000 ± 0.0000 | 200 |"
         in table
     )
-    assert f"-0.4000 (t = {t:+.1f})" in table
+    # With its 95 % t interval (1 degree of freedom): mean +- t_0.975 * std / sqrt(2).
+    from scipy.stats import t as t_dist
+
+    half = t_dist.ppf(0.975, 1) * diffs.std(ddof=1) / math.sqrt(2)
+    assert f"-0.4000 [{-0.4 - half:+.4f}, {-0.4 + half:+.4f}] (t = {t:+.1f})" in table
     assert "Trained on" not in table  # rows from before runs recorded their machine
     # Other references: the grid's names for them (an ablation grid's PRoPE, say).
     renamed = [RunResult(**{**vars(r), "pe": {"prope": "qk_P+2D__vo_P+2D"}.get(r.pe, r.pe)})
                for r in runs]  # fmt: skip
     table = comparison_table(renamed, references=["qk_P+2D__vo_P+2D"])
     assert "| final vs qk_P+2D__vo_P+2D |" in table and "final vs rope" not in table
-    assert f"+0.4000 (t = {-t:+.1f})" in table  # rope against it
+    assert f"+0.4000 [{0.4 - half:+.4f}, {0.4 + half:+.4f}] (t = {-t:+.1f})" in table  # rope
 
 
 def test_factorial_effects_by_hand():

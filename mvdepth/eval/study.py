@@ -23,7 +23,12 @@ and ``prope`` unless the preset names the runs of its grid that are them (an abl
 PRoPE ``qk_P+2D__vo_P+2D``). A grid that is a two-level factorial (the ablations: each stream
 part in or out) declares it as ``design``, and the table adds each part's main effect and each
 pair's interaction (:func:`factorial_effects`); a factor named in ``contrasts`` gets its levels
-compared with its first, per encoding, paired by seed (:func:`level_contrasts`).
+compared with its first, per encoding, paired by seed (:func:`level_contrasts`). A preset's
+``hypotheses`` are its pre-registered comparisons (``docs/study-protocol.md``): each a paired
+difference of an encoding and a reference with its confidence interval and t test, some also a
+test of equivalence (TOST), Holm-corrected per family, with the protocol's verdict
+(:func:`evaluate_hypotheses`, :func:`hypotheses_table`; the statistics in
+:mod:`mvdepth.eval.stats`).
 
 Failure behaviour: the results file is read strictly (:func:`read_record`): a line that is not
 JSON, or not a row of this tool, raises :class:`StudyRecordError` naming the file and the line,
@@ -41,7 +46,7 @@ import os
 import subprocess
 import sys
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
 from dataclasses import MISSING, asdict, dataclass, field, fields
@@ -57,6 +62,7 @@ from omegaconf.errors import OmegaConfBaseException
 from mvdepth.config import CONFIG_DIR, apply_overrides, compose
 from mvdepth.errors import ConfigError, UserError
 from mvdepth.eval.evaluate import evaluate_checkpoints
+from mvdepth.eval.stats import PairedDifference, Tost, holm, paired_difference, tost, verdict
 from mvdepth.pe import ENCODING_OPTIONS, resolve_encoding
 from mvdepth.runs import RunDir, config_differences, stored_config
 from mvdepth.utils.io import read_jsonl, write_text_atomic
@@ -222,8 +228,12 @@ class Study:
     # Factors whose levels the table compares, each against the factor's first level, per PE
     # and paired by seed (:func:`level_contrasts`); [] for none.
     contrasts: list[str] = field(default_factory=list)
+    # Pre-registered comparisons, {equivalence_margin, alpha, tests: [{id, encoding, reference,
+    # equivalence}]} (:func:`parse_hypotheses`); {} for none.
+    hypotheses: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        parse_hypotheses(self.hypotheses)  # a bad one fails here, before any run starts
         if self.design:
             check_design(self.design)
         for factor in self.contrasts:
@@ -280,6 +290,11 @@ class Study:
         study = cls(**data)
         compose([f"experiment={study.experiment}", *study.overrides])  # raises naming a bad one
         return study
+
+    @property
+    def hypothesis_plan(self) -> Hypotheses | None:
+        """The parsed :attr:`hypotheses` (None for none)."""
+        return parse_hypotheses(self.hypotheses)
 
     def runs(self, out: Path) -> list[RunSpec]:
         """Every run of the grid: factors outermost, then seeds, then encodings, so that a
@@ -572,6 +587,9 @@ def run_study(
         table += "\n" + factorial_effects(done, study.design, study.metric)
     for factor in study.contrasts:
         table += "\n" + level_contrasts(done, factor, list(study.factors[factor]), study.metric)
+    if (plan := study.hypothesis_plan) is not None:
+        values, source = endpoint_values(done, study.metric)
+        table += "\n" + hypotheses_table(values, plan, source=source)
     (out / "table.md").write_text(table)
     return {"runs": len(runs), "failed": [str(r.run_dir) for r in failed], "figures": figures}
 
@@ -603,7 +621,8 @@ def comparison_table(
 ) -> str:
     """Markdown: per factor level, per PE, mean +- std over seeds at the final step and at
     the best step (lowest mean over seeds), and the final difference to each of
-    ``references`` (PE names, default :data:`REFERENCES`; paired by seed, with its t)."""
+    ``references`` (PE names, default :data:`REFERENCES`; paired by seed, with its 95 %
+    confidence interval and t: ``-0.0450 [-0.0812, -0.0088] (t = -2.8)``)."""
     lines = []
     for group in dict.fromkeys(r.group for r in runs):
         members = [r for r in runs if r.group == group]
@@ -637,6 +656,8 @@ def comparison_table(
             *(f"final vs {name}" for name in references),
         ]  # fmt: skip
         lines += [f"### {group}\n", markdown_table(headers, rows), ""]
+        if any(name in paired for name in references):
+            lines += [_VERSUS_LEGEND, ""]
         if note := _trained_on(members):
             lines += [note, ""]
     return "\n".join(lines)
@@ -764,17 +785,29 @@ def _trained_on(runs: list[RunResult]) -> str:
     )
 
 
+_VERSUS_LEGEND = (
+    "final vs: the mean over seeds of PE - reference paired by seed, [its 95 % confidence "
+    "interval] (paired t)."
+)
+
+
 def _versus(values: dict[int, float], reference: dict[int, float] | None) -> str:
-    """Mean difference to a reference on the seeds both have and the paired t statistic (runs
-    of one seed share their data stream, so pairing removes the seed-to-seed spread; with 3
-    seeds |t| > 4.3 is p < 0.05). The number of pairs follows in brackets when it is fewer
-    than the PE's seeds."""
+    """Mean difference to a reference on the seeds both have, its 95 % t confidence interval
+    and the paired t statistic, ``-0.0450 [-0.0812, -0.0088] (t = -2.8)`` (runs of one seed
+    share their data stream, so pairing removes the seed-to-seed spread; with 3 seeds |t| >
+    4.3 is p < 0.05). The number of pairs follows the t, ``(t = -2.8, 2 seeds)``, when it is
+    fewer than the PE's seeds; one pair (or a non-finite value) gives the mean alone."""
     common = sorted(set(values) & set(reference or {}))
     if not common:
         return "-"
-    diff = np.array([values[seed] - reference[seed] for seed in common])
-    note = f" [{len(common)} seeds]" if len(common) < len(values) else ""
-    return _mean_t(diff) + note
+    a = np.array([values[seed] for seed in common])
+    b = np.array([reference[seed] for seed in common])
+    note = f", {len(common)} seeds" if len(common) < len(values) else ""
+    if len(common) < 2 or not np.isfinite(a - b).all():
+        return f"{(a - b).mean():+.4f}" + (f" ({note[2:]})" if note else "")
+    d = paired_difference(a, b)
+    low, high = d.ci
+    return f"{d.mean:+.4f} [{low:+.4f}, {high:+.4f}] (t = {d.t:+.1f}{note})"
 
 
 def _mean_t(diff: np.ndarray) -> str:
@@ -785,3 +818,282 @@ def _mean_t(diff: np.ndarray) -> str:
     spread = diff.std(ddof=1) / math.sqrt(len(diff))
     t = diff.mean() / spread if spread > 0 else math.copysign(math.inf, diff.mean())
     return f"{diff.mean():+.4f} (t = {t:+.1f})"
+
+
+# --- pre-registered hypotheses: paired tests, TOST, Holm, verdicts ------------------------------
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """One pre-registered comparison: ``encoding - reference`` paired by seed (lower is
+    better), with a test of equivalence (TOST) too when ``equivalence``."""
+
+    id: str
+    encoding: str
+    reference: str
+    equivalence: bool = False
+
+
+@dataclass(frozen=True)
+class Hypotheses:
+    """A preset's ``hypotheses``: its tests, the equivalence margin as a fraction of the
+    reference's mean (``0.02``: +-2 %; needed when a test has ``equivalence``) and the
+    family-wise level of Holm's correction."""
+
+    tests: tuple[Hypothesis, ...]
+    equivalence_margin: float | None = None
+    alpha: float = 0.05
+
+
+_HYPOTHESES_KEYS = ("tests", "equivalence_margin", "alpha")
+_TEST_KEYS = tuple(f.name for f in fields(Hypothesis))
+
+
+def parse_hypotheses(data) -> Hypotheses | None:
+    """The :class:`Hypotheses` of a preset's ``hypotheses`` mapping (None for an empty one).
+
+    Raises:
+        StudyError: (one line) for unknown keys (naming them), a test without an ``id``,
+            ``encoding`` or ``reference``, a repeated id, a test of an encoding against
+            itself, an equivalence test without a margin > 0, or an alpha outside (0, 1).
+    """
+    if not data:
+        return None
+    if not isinstance(data, Mapping):
+        raise StudyError(f"hypotheses: a mapping of {list(_HYPOTHESES_KEYS)}, got {data!r}")
+    unknown = sorted(set(data) - set(_HYPOTHESES_KEYS))
+    if unknown:
+        raise StudyError(
+            f"hypotheses: unknown keys {unknown}; hypotheses has {list(_HYPOTHESES_KEYS)}"
+        )
+    raw = data.get("tests")
+    if not isinstance(raw, list) or not raw:
+        raise StudyError(f"hypotheses: 'tests' must be a non-empty list, got {raw!r}")
+    tests = []
+    for number, test in enumerate(raw):
+        where = f"hypotheses: test {number}"
+        if not isinstance(test, Mapping):
+            raise StudyError(f"{where}: a mapping of {list(_TEST_KEYS)}, got {test!r}")
+        where = f"hypotheses: test {test.get('id', number)!r}"
+        unknown = sorted(set(test) - set(_TEST_KEYS))
+        if unknown:
+            raise StudyError(f"{where}: unknown keys {unknown}; a test has {list(_TEST_KEYS)}")
+        missing = [key for key in ("id", "encoding", "reference") if key not in test]
+        if missing:
+            raise StudyError(f"{where}: needs {missing}")
+        if not isinstance(test.get("equivalence", False), bool):
+            raise StudyError(f"{where}: equivalence must be true or false")
+        hypothesis = Hypothesis(
+            str(test["id"]), str(test["encoding"]), str(test["reference"]),
+            test.get("equivalence", False),
+        )  # fmt: skip
+        if hypothesis.encoding == hypothesis.reference:
+            raise StudyError(f"{where}: compares {hypothesis.encoding!r} with itself")
+        tests.append(hypothesis)
+    repeated = sorted(i for i, n in Counter(t.id for t in tests).items() if n > 1)
+    if repeated:
+        raise StudyError(f"hypotheses: repeated test ids {repeated}")
+    margin = data.get("equivalence_margin")
+    if margin is not None and (
+        isinstance(margin, bool) or not isinstance(margin, (int, float)) or not margin > 0
+    ):
+        raise StudyError(
+            f"hypotheses: equivalence_margin must be a fraction > 0 of the reference's mean, "
+            f"got {margin!r}"
+        )
+    if margin is None and any(t.equivalence for t in tests):
+        raise StudyError(
+            "hypotheses: equivalence tests "
+            f"{[t.id for t in tests if t.equivalence]} need an equivalence_margin"
+        )
+    alpha = data.get("alpha", 0.05)
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0 < alpha < 1:
+        raise StudyError(f"hypotheses: alpha must be in (0, 1), got {alpha!r}")
+    return Hypotheses(tuple(tests), None if margin is None else float(margin), float(alpha))
+
+
+@dataclass(frozen=True)
+class HypothesisOutcome:
+    """The result of one :class:`Hypothesis` in one setting (factor levels).
+
+    ``seeds``: the seeds both encodings have (the pairs); ``difference``: the paired analysis
+    (None when it cannot be made: fewer than 2 pairs, or a non-finite value; ``untested`` says
+    why); ``p_holm``: its Holm-adjusted p value over the family of every difference test of the
+    preset; ``margin``: the equivalence margin in the metric's units (``equivalence_margin``
+    times the absolute mean of the reference over the pairs); ``equivalence`` and
+    ``p_tost_holm``: the TOST and its p value adjusted over the family of the preset's
+    equivalence tests (None for a test without equivalence)."""
+
+    hypothesis: Hypothesis
+    setting: str
+    seeds: tuple[int, ...]
+    difference: PairedDifference | None
+    p_holm: float | None
+    margin: float | None
+    equivalence: Tost | None
+    p_tost_holm: float | None
+    verdict: str
+    untested: str = ""
+
+    @property
+    def n(self) -> int:
+        """The number of pairs (seeds both encodings have)."""
+        return len(self.seeds)
+
+
+def evaluate_hypotheses(
+    values: Mapping[str, Mapping[str, Mapping[int, float]]], plan: Hypotheses
+) -> list[HypothesisOutcome]:
+    """Every hypothesis of ``plan`` in every setting of ``values``, Holm-corrected.
+
+    Args:
+        values: ``{setting: {encoding: {seed: value}}}``, the endpoint of each run (a grid
+            without factors has the one setting ``"all"``; see :func:`endpoint_values`).
+        plan: The preset's hypotheses.
+
+    Returns:
+        One :class:`HypothesisOutcome` per setting and hypothesis (settings outer, in the order
+        of ``values``, tests inner, in the order of ``plan``), each paired on the seeds that
+        both its encodings have. The two Holm families are every difference test, and every
+        equivalence test, of all settings; a test that cannot be made (fewer than 2 pairs)
+        counts in its family with p = 1, so the family keeps its pre-registered size.
+    """
+    rows = []
+    for setting, by_pe in values.items():
+        for h in plan.tests:
+            a, b = by_pe.get(h.encoding, {}), by_pe.get(h.reference, {})
+            seeds = tuple(sorted(set(a) & set(b)))
+            x = np.array([a[s] for s in seeds], dtype=float)
+            y = np.array([b[s] for s in seeds], dtype=float)
+            untested = ""
+            if len(seeds) < 2:
+                untested = f"{len(seeds)} paired seeds"
+            elif not (np.isfinite(x).all() and np.isfinite(y).all()):
+                bad = [s for s, u, v in zip(seeds, x, y, strict=True) if not np.isfinite(u - v)]
+                untested = f"non-finite values at seeds {bad}"
+            difference = equivalence = margin = None
+            if not untested:
+                difference = paired_difference(x, y)
+                if h.equivalence:
+                    margin = plan.equivalence_margin * abs(float(y.mean()))
+                    if margin > 0:
+                        equivalence = tost(x, y, margin)
+                    else:
+                        untested = "the reference's mean is 0: no margin"
+            rows.append((h, setting, seeds, difference, margin, equivalence, untested))
+    p_diff = holm([1.0 if d is None else d.p for _, _, _, d, _, _, _ in rows])
+    equivalence_rows = [i for i, row in enumerate(rows) if row[0].equivalence]
+    p_tost = holm([1.0 if rows[i][5] is None else rows[i][5].p for i in equivalence_rows])
+    p_tost_by_row = dict(zip(equivalence_rows, p_tost.tolist(), strict=True))
+    outcomes = []
+    for i, (h, setting, seeds, difference, margin, equivalence, untested) in enumerate(rows):
+        p_holm = None if difference is None else float(p_diff[i])
+        p_tost_holm = None if equivalence is None else p_tost_by_row[i]
+        if difference is None:
+            result = "not tested"
+        else:
+            result = verdict(difference.mean, p_holm, p_tost_holm, plan.alpha)
+        outcomes.append(HypothesisOutcome(
+            h, setting, seeds, difference, p_holm, margin, equivalence, p_tost_holm, result,
+            untested,
+        ))  # fmt: skip
+    return outcomes
+
+
+def _p(p: float | None) -> str:
+    """A p value: 3 decimals, scientific below 0.001, "-" for none."""
+    if p is None:
+        return "-"
+    return f"{p:.3f}" if p >= 0.001 or p == 0 else f"{p:.1e}"
+
+
+def hypotheses_table(
+    values: Mapping[str, Mapping[str, Mapping[int, float]]],
+    plan: Hypotheses,
+    *,
+    source: str = "final l1",
+) -> str:
+    """Markdown: the "Pre-registered hypotheses" table of :func:`evaluate_hypotheses`.
+
+    Per setting (a column when ``values`` has more than the one setting ``"all"``) and
+    hypothesis: n (paired seeds), the mean difference, its 95 % confidence interval, t, the
+    two-sided p and its Holm-adjusted value, and for the equivalence tests the margin, the
+    TOST p and its Holm-adjusted value; then the verdict (:func:`mvdepth.eval.stats.verdict`).
+    ``source`` names the values (``"final test l1"``) in the heading.
+    """
+    outcomes = evaluate_hypotheses(values, plan)
+    with_setting = list(values) != ["all"]
+    rows = []
+    for o in outcomes:
+        h, d = o.hypothesis, o.difference
+        stats = ["-"] * 5
+        if d is not None:
+            low, high = d.ci
+            stats = [f"{d.mean:+.4f}", f"[{low:+.4f}, {high:+.4f}]", f"{d.t:+.2f}", _p(d.p),
+                     _p(o.p_holm)]  # fmt: skip
+        if o.equivalence is not None:
+            tost_cells = [f"±{o.margin:.4f}", _p(o.equivalence.p), _p(o.p_tost_holm)]
+        else:
+            tost_cells = ["-", "-", "-"]
+        result = f"{o.verdict} ({o.untested})" if o.untested else o.verdict
+        rows.append([
+            h.id, *([o.setting] if with_setting else []), f"{h.encoding} - {h.reference}",
+            o.n, *stats, *tost_cells, result,
+        ])  # fmt: skip
+    headers = [
+        "id", *(["setting"] if with_setting else []), "comparison", "n", "mean diff", "95 % CI",
+        "t", "p", "Holm p", "margin", "TOST p", "Holm TOST p", "verdict",
+    ]  # fmt: skip
+    differences = len(outcomes)
+    equivalences = sum(o.hypothesis.equivalence for o in outcomes)
+    notes = (
+        f"Paired by seed: n is the number of seeds both encodings have; mean diff is encoding - "
+        f"reference (lower is better), with its 95 % t interval and the two-sided paired t test. "
+        f"Holm's correction at family-wise alpha {plan.alpha:g} over the {differences} "
+        f"difference test{'s' if differences > 1 else ''}"
+    )
+    if equivalences:
+        notes += (
+            f" and, separately, the {equivalences} equivalence "
+            f"test{'s' if equivalences > 1 else ''} (TOST, margin "
+            f"±{100 * plan.equivalence_margin:g} % of the reference's mean over the paired "
+            "seeds)"
+        )
+    notes += "; a test without 2 pairs counts in its family with p = 1."
+    return "\n".join([
+        f"### Pre-registered hypotheses: {source}\n", markdown_table(headers, rows), "", notes, ""
+    ])  # fmt: skip
+
+
+TEST_FIELD = "test"
+"""The attribute of a :class:`RunResult` that holds its final checkpoint's test-set scores,
+``{metric: value}`` (or the value itself), once the results rows record them; absent or None
+in rows without them."""
+
+
+def _test_value(run: RunResult, metric: str) -> float | None:
+    recorded = getattr(run, TEST_FIELD, None)
+    if isinstance(recorded, Mapping):
+        recorded = recorded.get(metric)
+    return None if recorded is None else float(recorded)
+
+
+def endpoint_values(
+    runs: Sequence[RunResult], metric: str = "l1"
+) -> tuple[dict[str, dict[str, dict[int, float]]], str]:
+    """The protocol's endpoint of each run, ``{setting: {pe: {seed: value}}}``, and the name
+    of the set it comes from: the final checkpoint's test ``metric`` when every run with
+    scores has one recorded (:data:`TEST_FIELD`), else the final validation ``metric`` of
+    every run (never a mix), labelled so."""
+    scored = [r for r in runs if r.scores]
+    tests = {id(r): _test_value(r, metric) for r in scored}
+    use_test = bool(scored) and all(v is not None for v in tests.values())
+    values: dict[str, dict[str, dict[int, float]]] = {}
+    for r in scored:
+        value = tests[id(r)] if use_test else r.scores[max(r.scores)]
+        values.setdefault(r.group, {}).setdefault(r.pe, {})[r.seed] = value
+    if use_test:
+        return values, f"final test {metric}"
+    recorded = sum(v is not None for v in tests.values())
+    why = f"test values for {recorded} of {len(scored)} runs only" if recorded else "no test values"
+    return values, f"final validation {metric} ({why})"

@@ -8,8 +8,10 @@
 
 (``python tools/study.py ...`` is the same command.)
 
-Writes ``<out>/table.md`` and ``<out>/curves*.png|pdf``; runs live below ``<out>``. Running the
-same command again skips finished runs and evaluations and resumes interrupted ones. Each
+Writes ``<out>/table.md`` (with a "Pre-registered hypotheses" table when the preset declares
+``hypotheses``: paired t tests with 95 % intervals, TOST, Holm-adjusted p values and verdicts)
+and ``<out>/curves*.png|pdf``; runs live below ``<out>``. Running the same command again
+skips finished runs and evaluations and resumes interrupted ones. Each
 finished run is also recorded in the results file (``<out>/results.jsonl`` unless ``--results``
 names another): a run recorded there is not trained again even if its folder is gone, so a study
 continues in another session or on another machine from that file alone.
