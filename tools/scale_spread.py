@@ -2,6 +2,7 @@
 
     python tools/scale_spread.py                      # orbit, fixed vs varied baseline
     python tools/scale_spread.py --trajectories orbit pan dolly truck random --samples 200
+    python tools/scale_spread.py --trajectories lookat --baselines 0.05:1.0   # S2's precondition
 
 For each trajectory and baseline range, over ``--samples`` validation samples of the study's
 views and size: the std of log(normalisation factor / mean scene depth) and the L1 of the
@@ -11,6 +12,9 @@ per-sample constant fitted on them), and the L1 of the setting's mean layout (a 
 of depth / median depth over ``--layout-samples`` training samples, seed 0) times each sample's
 own scale and times the rotation line's: what a model gets from the cameras and a layout that
 ignores the images. See :mod:`mvdepth.data.statistics`. A Markdown table.
+
+``--baselines`` takes one or more ranges, each ``low:high`` (``0.05:1.0`` is one range, the
+study's) or a single value (a fixed baseline); given, it replaces the default pair.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ def main() -> None:
     parser.add_argument("--trajectories", nargs="+", default=["orbit"])
     parser.add_argument(
         "--baselines", nargs="+", type=_range, default=[(0.3, 0.3), (0.05, 1.0)],
-        help="relative baseline ranges low:high (a single value: fixed)",
+        help="relative baseline ranges, each low:high (a single value: fixed)",
     )  # fmt: skip
     parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--views", type=int, default=4)

@@ -67,7 +67,8 @@ def depth_scale_statistics(
       world-to-camera). After the normalisation the translations all have length 1 on average,
       so the relative rotations are what the cameras alone say about the scale: on an orbit
       the angle grows with the baseline, under a dolly or truck it is 0 (R^2 = 0) and the scale
-      can only come from the images' parallax;
+      can only come from the images' parallax; under ``lookat`` the views turn by angles drawn
+      independently of the baseline (R^2 about 0, though they do turn);
     - ``rotation_fit_l1``: the L1 of predicting each sample's depth as that line's scale
       (one constant per sample, from the cameras alone);
     - with a ``layout (S, H, W)`` (:func:`mean_layout`, best taken from other samples):

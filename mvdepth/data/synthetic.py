@@ -12,7 +12,13 @@ Camera trajectories control how rotation and translation change together:
 - ``dolly`` / ``truck``: one orientation, the centre moves along / across the view (translation
   only);
 - ``random``: cameras spread in random directions around the first one, looking near the centre;
-- ``mixed``: one of the above per scene.
+- ``lookat``: centres displaced from the first one in random directions, each view turned from
+  the first by an angle drawn independently of the baseline, towards its own aim point near the
+  scene centre (both change, but the turn does not tell the depth scale; see
+  :func:`trajectory_cameras`);
+- ``mixed``: one of ``orbit``, ``pan``, ``dolly``, ``truck``, ``random`` per scene
+  (:data:`MIXED_TRAJECTORIES`; ``lookat`` came later and is left out, so that the seeded
+  ``mixed`` items stay as they were).
 """
 
 from __future__ import annotations
@@ -30,14 +36,21 @@ from mvdepth.data.transforms import resolve_item_key
 from mvdepth.geometry import normalize_scene
 from mvdepth.geometry.conventions import look_at
 
-Trajectory = Literal["orbit", "pan", "dolly", "truck", "random", "mixed"]
-TRAJECTORIES = ("orbit", "pan", "dolly", "truck", "random")
+Trajectory = Literal["orbit", "pan", "dolly", "truck", "random", "lookat", "mixed"]
+TRAJECTORIES = ("orbit", "pan", "dolly", "truck", "random", "lookat")
+MIXED_TRAJECTORIES = ("orbit", "pan", "dolly", "truck", "random")
+"""The modes ``mixed`` draws from: the five it always had (adding one would change which mode,
+and so which cameras, every seeded ``mixed`` item gets)."""
 _LIGHT = (np.array([0.4, -0.3, 0.85]) / np.linalg.norm([0.4, -0.3, 0.85])).astype(np.float32)
 _ROOM = 6.0  # half size of the room: every ray hits something
 _PARITY_RAY = (np.array([0.31, 0.42, 0.85]) / np.linalg.norm([0.31, 0.42, 0.85])).astype(np.float32)
 _CAMERA_TRIES = 20  # redraws of a trajectory whose cameras would sit inside or on an object
-_INSIDE = 5.5  # dolly and truck centres stay this close to the scene centre (inside the room)
+_INSIDE = 5.5  # dolly, truck (and lookat) centres stay this close to the scene centre
 _MIN_START = 2.0  # ... and start at least this far from it
+_LOOKAT_TURN = (0.05, 0.45)  # lookat: each view's turn from the first (radians), uniform
+_LOOKAT_AIM = 0.4  # lookat: std (per axis) of each view's aim point around the scene target
+_LOOKAT_HEIGHT = (-1.5, 4.0)  # lookat: centres between these heights (the floor is at -2) ...
+_LOOKAT_DIRECTIONS = 50  # ... and inside _INSIDE horizontally: redraws of a displacement
 DEFAULT_BASELINE = (0.05, 1.0)
 """Relative baseline range of the trajectories (see :func:`trajectory_cameras`): an order of
 magnitude, so that the cameras carry the normalised depth scale."""
@@ -68,13 +81,36 @@ def trajectory_cameras(
     ``baseline``: the range of the relative baseline ``b``, drawn log-uniformly once per sample:
     the distance between consecutive camera centres (``orbit``, ``dolly``, ``truck``) or from
     the first centre to each other one (``random``: in random directions, at the first one's
-    distance from the target), divided by the first camera's distance to the point it looks at.
+    distance from the target; ``lookat``: in random directions), divided by the first
+    camera's distance to the point it looks at.
     After the scene normalisation (mean distance of the other centres to frame 0 = 1) the
     depths scale like ``1 / b``, so a range of an order of magnitude makes the normalised depth
     something the images alone cannot tell, and the cameras can. ``pan`` (one centre) ignores
     it. ``dolly`` and ``truck`` keep every centre inside the room: a
     start too far out for the whole path moves in, and a path longer than the room allows
     gets smaller steps.
+
+    ``lookat`` separates the views' turn from the baseline. On an orbit (and ``random``) every
+    view looks at the scene centre, so the relative rotation grows with ``b`` and the depth
+    scale can be read from the rotations alone (R^2 0.88 of log scale on log angle,
+    ``tools/scale_spread.py``); aiming each view at its own random point does not fix that
+    (aim points within the scene's middle still leave R^2 0.2-0.7: the convergence on the
+    scene dominates). Here the first camera stands as in ``orbit`` and looks at the target;
+    each other centre is the first one displaced by exactly ``b * d`` (``d``: the first
+    camera's distance to its target) in a random direction, redrawn until it lies inside the
+    room (horizontally within ``_INSIDE`` of the centre, at a height in ``_LOOKAT_HEIGHT``;
+    else towards the target). Each view then turns from the first by an angle ``theta``
+    drawn uniformly from ``_LOOKAT_TURN`` independently of ``b``, in the direction of its own
+    aim point (the target plus ``N(0, _LOOKAT_AIM)`` per axis): of the directions at
+    ``theta`` from the first view's axis it takes the one nearest to its aim point, so it
+    looks at the point of that ray nearest its aim, and the scene's middle stays in view.
+    The rotation angle is set by ``theta`` and the aim points, not by ``b`` (R^2 0.00 over
+    1,000 samples), and the views overlap (0.72 of frame 0's pixels land inside view 1, orbit
+    0.82), so the scale is still in cameras plus images. The normalisation factor is exactly
+    ``b * d`` here (about twice an orbit's, whose views are ``b * d`` apart in turn), so the
+    normalised depths are about twice as large. The whole cameras still carry a little of the
+    scale: the optical axes lean towards aim points near the scene (a line in log angle and the
+    log depth of the axes' nearest approach explains R^2 0.2 of the log scale, orbit 0.88).
     """
     b = draw_baseline(rng, baseline)
     radius = rng.uniform(3.0, 4.5)
@@ -138,6 +174,34 @@ def trajectory_cameras(
             # Each view looks near the target, off by an amount that grows with the spread.
             aim = target + rng.normal(0, 0.25 * b * distance, 3)
             cameras.append(look_at(target + distance * turned, aim))
+        return np.stack(cameras)
+    if mode == "lookat":
+        start = np.array([radius * np.cos(azimuth), radius * np.sin(azimuth), height])
+        first = look_at(start, target)
+        distance = np.linalg.norm(start - target)
+        axis = first[2, :3]  # the first view's optical axis (OpenCV: camera z)
+        cameras = [first]
+        for _ in k[1:]:
+            for _ in range(_LOOKAT_DIRECTIONS):
+                direction = rng.normal(size=3)
+                center = start + b * distance * direction / np.linalg.norm(direction)
+                if (
+                    np.abs(center[:2]).max() < _INSIDE
+                    and _LOOKAT_HEIGHT[0] < center[2] < _LOOKAT_HEIGHT[1]
+                ):
+                    break
+            else:  # towards the target: inside the room for b <= 1
+                center = start + b * (target - start)
+            aim = target + rng.normal(0, _LOOKAT_AIM, 3)
+            theta = rng.uniform(*_LOOKAT_TURN)
+            # The aim's direction, less its part along the first axis: where to turn.
+            towards = aim - center
+            towards -= (towards @ axis) * axis
+            if np.linalg.norm(towards) < 1e-9:  # aim straight ahead: any way will do
+                towards = np.cross(axis, rng.normal(size=3))
+            towards /= np.linalg.norm(towards)
+            forward = np.cos(theta) * axis + np.sin(theta) * towards
+            cameras.append(look_at(center, center + forward))
         return np.stack(cameras)
     raise ValueError(f"unknown trajectory {mode!r}; choose from {TRAJECTORIES + ('mixed',)}")
 
@@ -265,7 +329,10 @@ class SyntheticDataset(Dataset):
         num_views: views per sample.
         image_size: ``(H, W)``.
         seed: base seed.
-        trajectory: a mode of :data:`TRAJECTORIES`, ``mixed`` (one of them per scene) or a list
+        trajectory: a mode of :data:`TRAJECTORIES` (``lookat``: the views' turn is drawn
+            independently of the baseline, so the relative rotations alone do not tell the
+            normalised depth scale, unlike ``orbit``; see :func:`trajectory_cameras`),
+            ``mixed`` (one of :data:`MIXED_TRAJECTORIES` per scene, not ``lookat``) or a list
             of modes to mix.
         length: number of items, or ``None`` for an endless stream (``2**62`` distinct scenes).
         num_primitives: ``[low, high)`` objects per scene.
@@ -293,7 +360,7 @@ class SyntheticDataset(Dataset):
         baseline: tuple[float, float] = DEFAULT_BASELINE,
         centres: str = "others",
     ):
-        modes = TRAJECTORIES if trajectory == "mixed" else trajectory
+        modes = MIXED_TRAJECTORIES if trajectory == "mixed" else trajectory
         modes = (modes,) if isinstance(modes, str) else tuple(modes)
         if not modes or any(m not in TRAJECTORIES for m in modes):
             raise ValueError(
