@@ -486,3 +486,44 @@ def test_study_user_errors_end_in_one_line(tmp_path, capsys):
     preset = tmp_path / "typo.yaml"
     preset.write_text("experiment: study_small\npes: [rope]\nseeds: [0]\nseed: [1]\n")
     assert "unknown study keys ['seed']" in study_fails_in_one_line(capsys, [str(preset)])
+
+
+@pytest.mark.slow
+def test_a_study_with_a_test_set_records_it_and_tests_its_hypotheses_on_it(tmp_path):
+    """test_set: true evaluates each finished run's final weights once on the held-out test
+    split (256 samples) and records it in the row; the pre-registered table then reads the
+    test values, not the validation ones."""
+    from mvdepth.validation import TEST_ITEMS
+
+    preset = tmp_path / "toy.yaml"
+    preset.write_text(
+        "experiment: study_small\n"
+        "pes: [rope, prope]\n"
+        "seeds: [0, 1]\n"
+        "test_set: true\n"
+        "hypotheses: {tests: [{id: H1a, encoding: prope, reference: rope}]}\n"
+        "overrides: [train.steps=2, train.val_every=2, train.save_every=2, data.val.0.items=2,\n"
+        "            data.image_width=28, 'data.val.0.image_size=[28,28]', 'data.views=[2,2]',\n"
+        "            data.val.0.num_views=2, model.backbone.embed_dim=32,\n"
+        "            model.aggregator.embed_dim=32]\n"
+    )
+    study = Study.load(preset, ["threads_per_run=1"])
+    out = tmp_path / "study"
+    run_study(study, out, jobs=2, progress=False)
+    rows = read_jsonl(out / "results.jsonl")
+    assert len(rows) == 4
+    for row in rows:
+        test = row["test"]
+        assert test["split"] == "test" and test["samples"] == TEST_ITEMS
+        evaluated = [
+            r for r in read_jsonl(out / row["run"] / "eval-test" / "results.jsonl")
+            if r.get("units") == "normalised" and "dataset" in r
+        ]  # fmt: skip
+        assert [r["split"] for r in evaluated] == ["test"]
+        assert test["l1"] == pytest.approx(evaluated[0]["l1"])
+        assert test["l1"] != pytest.approx(row["scores"][-1][1])  # not the validation value
+    table = (out / "table.md").read_text()
+    assert "### Pre-registered hypotheses: final test l1" in table
+    by_seed = {(r["pe"], r["seed"]): r["test"]["l1"] for r in rows}
+    mean = np.mean([by_seed["prope", s] - by_seed["rope", s] for s in (0, 1)])
+    assert f"| H1a | prope - rope | 2 | {mean:+.4f} |" in table

@@ -154,7 +154,9 @@ class RunResult:
     :class:`mvdepth.eval.curves.Run` holds them, ``{dataset: {metric: (steps, values)}}``;
     ``machines``: where it trained (:meth:`mvdepth.runs.RunDir.read_machines`; [] in rows of
     runs from before runs recorded it); ``config``: the config it trained with, without
-    :data:`WHERE_KEYS` (None in rows from before rows kept it)."""
+    :data:`WHERE_KEYS` (None in rows from before rows kept it); ``test``: the final weights
+    on the held-out test split, ``{metric: value, "samples": n, "split": "test"}`` (None when
+    the study evaluates no test set, :attr:`Study.test_set`)."""
 
     run: str
     pe: str
@@ -167,6 +169,7 @@ class RunResult:
     curves: dict[str, dict[str, tuple[list[float], list[float]]]]
     machines: list[dict] = field(default_factory=list)
     config: dict | None = None
+    test: dict | None = None
 
     @property
     def group(self) -> str:
@@ -231,6 +234,10 @@ class Study:
     # Pre-registered comparisons, {equivalence_margin, alpha, tests: [{id, encoding, reference,
     # equivalence}]} (:func:`parse_hypotheses`); {} for none.
     hypotheses: dict = field(default_factory=dict)
+    # Evaluate each finished run's final weights once on the held-out test split
+    # (:func:`~mvdepth.eval.evaluate.evaluate_checkpoints` with ``split="test"``) and record it
+    # in its row (:data:`TEST_FIELD`): the protocol's primary endpoint (docs/study-protocol.md).
+    test_set: bool = False
 
     def __post_init__(self) -> None:
         parse_hypotheses(self.hypotheses)  # a bad one fails here, before any run starts
@@ -481,6 +488,24 @@ def collect_result(
     )  # fmt: skip
 
 
+def test_result(weights: Path, metric: str) -> dict:
+    """``weights`` (a run's ``model.safetensors``) on the held-out test split, evaluated once
+    (a re-run reads the cached rows of ``<run>/eval-test``): ``{metric: value of the
+    normalised-scale row, "samples": n, "split": "test"}``, the mean over the run's test sets
+    weighted by their samples when it has several."""
+    from mvdepth.eval.evaluate import eval_dir
+
+    rows = evaluate_checkpoints(
+        [weights], eval_dir(weights, "test"), units=("normalised",), split="test"
+    )
+    rows = [r for r in rows if "dataset" in r and r["units"] == "normalised"]
+    if not rows:
+        raise StudyError(f"{weights}: the test-set evaluation returned no row")
+    samples = sum(int(r["samples"]) for r in rows)
+    value = sum(float(r[metric]) * int(r["samples"]) for r in rows) / samples
+    return {metric: value, "samples": samples, "split": "test"}
+
+
 def _scores(run_dir: Path, metric: str, rows: list[dict] | None = None) -> dict[int, float]:
     """``{step: value}`` of the run's evaluated checkpoints (final weights as the last step):
     from ``rows`` (one evaluation's: the files as they are, one settings) where given."""
@@ -541,7 +566,10 @@ def run_study(
         rows = evaluate_checkpoints(
             files.model_files(), files.eval, items=items, units=("normalised",)
         )
-        recorded[_key(run, out)] = collect_result(run, out, study.metric, rows)
+        result = collect_result(run, out, study.metric, rows)
+        if study.test_set:
+            result.test = test_result(files.model, study.metric)
+        recorded[_key(run, out)] = result
         _write_results(results, recorded)
 
     # Finished folders missing from the record (moved in, or left by a study stopped before it
