@@ -44,6 +44,7 @@ nav:
   - Studies:
       - The PE study: study.md
       - "Study protocol (pre-registered)": study-protocol.md
+      - "The identifiability probe": probe.md
       - Small CPU study: study-small-cpu.md
       - "Small CPU study: history": study-small-cpu-history.md
       - Ray-space study: study-ray-space.md
