@@ -491,16 +491,16 @@ def test_study_user_errors_end_in_one_line(tmp_path, capsys):
 @pytest.mark.slow
 def test_a_study_with_a_test_set_records_it_and_tests_its_hypotheses_on_it(tmp_path):
     """test_set: true evaluates each finished run's final weights once on the held-out test
-    split (256 samples) and records it in the row; the pre-registered table then reads the
-    test values, not the validation ones."""
-    from mvdepth.validation import TEST_ITEMS
-
+    split and records it in the row (test_items caps it here, for speed; the split's own size
+    is tests/test_eval_test_split.py's); the pre-registered table then reads the test values,
+    not the validation ones."""
     preset = tmp_path / "toy.yaml"
     preset.write_text(
         "experiment: study_small\n"
         "pes: [rope, prope]\n"
         "seeds: [0, 1]\n"
         "test_set: true\n"
+        "test_items: 6\n"
         "hypotheses: {tests: [{id: H1a, encoding: prope, reference: rope}]}\n"
         "overrides: [train.steps=2, train.val_every=2, train.save_every=2, data.val.0.items=2,\n"
         "            data.image_width=28, 'data.val.0.image_size=[28,28]', 'data.views=[2,2]',\n"
@@ -514,7 +514,7 @@ def test_a_study_with_a_test_set_records_it_and_tests_its_hypotheses_on_it(tmp_p
     assert len(rows) == 4
     for row in rows:
         test = row["test"]
-        assert test["split"] == "test" and test["samples"] == TEST_ITEMS
+        assert test["split"] == "test" and test["samples"] == 6
         evaluated = [
             r for r in read_jsonl(out / row["run"] / "eval-test" / "results.jsonl")
             if r.get("units") == "normalised" and "dataset" in r

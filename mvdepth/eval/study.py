@@ -238,6 +238,9 @@ class Study:
     # (:func:`~mvdepth.eval.evaluate.evaluate_checkpoints` with ``split="test"``) and record it
     # in its row (:data:`TEST_FIELD`): the protocol's primary endpoint (docs/study-protocol.md).
     test_set: bool = False
+    # At most this many test samples per set (None: the test split's own size,
+    # :data:`mvdepth.validation.TEST_ITEMS` for synthetic data); for smoke tests only.
+    test_items: int | None = None
 
     def __post_init__(self) -> None:
         parse_hypotheses(self.hypotheses)  # a bad one fails here, before any run starts
@@ -488,15 +491,15 @@ def collect_result(
     )  # fmt: skip
 
 
-def test_result(weights: Path, metric: str) -> dict:
+def test_result(weights: Path, metric: str, items: int | None = None) -> dict:
     """``weights`` (a run's ``model.safetensors``) on the held-out test split, evaluated once
     (a re-run reads the cached rows of ``<run>/eval-test``): ``{metric: value of the
     normalised-scale row, "samples": n, "split": "test"}``, the mean over the run's test sets
-    weighted by their samples when it has several."""
+    weighted by their samples when it has several; ``items`` caps the samples per set."""
     from mvdepth.eval.evaluate import eval_dir
 
     rows = evaluate_checkpoints(
-        [weights], eval_dir(weights, "test"), units=("normalised",), split="test"
+        [weights], eval_dir(weights, "test"), items=items, units=("normalised",), split="test"
     )
     rows = [r for r in rows if "dataset" in r and r["units"] == "normalised"]
     if not rows:
@@ -568,7 +571,7 @@ def run_study(
         )
         result = collect_result(run, out, study.metric, rows)
         if study.test_set:
-            result.test = test_result(files.model, study.metric)
+            result.test = test_result(files.model, study.metric, study.test_items)
         recorded[_key(run, out)] = result
         _write_results(results, recorded)
 
