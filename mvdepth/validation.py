@@ -15,7 +15,7 @@ from omegaconf import DictConfig
 from tqdm.auto import tqdm
 
 from mvdepth.config import data_entries, options_of
-from mvdepth.data import build_dataset, collate_views
+from mvdepth.data import LOADERS, build_dataset, collate_views
 from mvdepth.data.index import BadSample
 from mvdepth.errors import ConfigError
 from mvdepth.metrics import METRICS, Alignment, MetricMeans, depth_metrics
@@ -35,11 +35,9 @@ TEST_ITEMS = 256
 A real dataset's ``test`` set is its whole test fold (``datasets/<name>/test.json``, or
 CO3D's own set lists with ``set_list``)."""
 
-NO_TEST_FOLD = {
-    "arkitscenes": "its official folds are Training and Validation only",
-    "wildrgbd": "its lists define train and val scenes only",
-}
-"""The datasets whose loaders have no ``test`` split, and why."""
+NO_TEST_FOLD = {name: cls.no_test_fold for name, cls in LOADERS.items() if cls.no_test_fold}
+"""The datasets whose loaders have no ``test`` split, and why (each loader's
+``no_test_fold``)."""
 
 
 class NoTestFoldError(ConfigError):

@@ -370,7 +370,7 @@ def fake_result(pe, seed, final, levels=None, test=None):
     result = RunResult(f"{pe}-seed{seed}", pe, seed, levels or {}, [f"pe={pe}"], "toy", "l1",
                        {100: 9.0, 200: final}, {})  # fmt: skip
     if test is not None:
-        result.test = test  # what the results rows will carry (mvdepth.eval.study.TEST_FIELD)
+        result.test = test  # what a study with test_set: true records
     return result
 
 

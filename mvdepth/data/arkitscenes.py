@@ -88,6 +88,7 @@ class ARKitScenesDataset(MultiViewDataset):
     """
 
     name = "arkitscenes"
+    no_test_fold = "its official folds are Training and Validation only"
 
     def __init__(
         self,

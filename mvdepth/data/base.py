@@ -112,6 +112,8 @@ class MultiViewDataset(Dataset):
     name: ClassVar[str] = ""
     index_chunk_size: ClassVar[int] = 64
     """Keys per resumable chunk of the index build."""
+    no_test_fold: ClassVar[str | None] = None
+    """Why the dataset has no ``test`` split (``None``: it has one, from its split files)."""
 
     def __init__(
         self,

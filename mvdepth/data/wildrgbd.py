@@ -40,6 +40,7 @@ class WildRGBDDataset(MultiViewDataset):
     """
 
     name = "wildrgbd"
+    no_test_fold = "its lists define train and val scenes only"
 
     def __init__(
         self,

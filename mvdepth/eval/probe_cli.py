@@ -21,20 +21,10 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from mvdepth.eval.cli import positive_int
-from mvdepth.utils.cli import one_line_errors
+from mvdepth.eval.cli import positive_float, positive_int
+from mvdepth.utils.cli import bounded_int, one_line_errors
 
 PROG = "mvdepth-probe"
-
-
-def _nonnegative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
-    return value
 
 
 def _fraction(text: str) -> float:
@@ -44,16 +34,6 @@ def _fraction(text: str) -> float:
         raise argparse.ArgumentTypeError(f"must be a number in (0, 1), got {text!r}") from None
     if not 0 < value < 1:
         raise argparse.ArgumentTypeError(f"must be a number in (0, 1), got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a number > 0, got {value}")
     return value
 
 
@@ -77,9 +57,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--qk", help="replace the query-key stream, e.g. P+2D")
     parser.add_argument("--vo", help="replace the value-output stream, e.g. Rt, KRt, R, t, none")
     parser.add_argument("--motion", default="joint", help="rotation, translation or joint")
-    parser.add_argument("--seed", type=_nonnegative_int, default=0)
+    parser.add_argument("--seed", type=bounded_int(0), default=0)
     parser.add_argument("--steps", type=positive_int, help="training steps (default 1500)")
-    parser.add_argument("--lr", type=_positive_float, help="Adam learning rate (default 3e-3)")
+    parser.add_argument("--lr", type=positive_float, help="Adam learning rate (default 3e-3)")
     parser.add_argument("--batch", type=positive_int, help="scenes per step (default 64)")
     parser.add_argument("--views", type=positive_int, help="views per scene (default 2)")
     parser.add_argument(

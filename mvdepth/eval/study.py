@@ -236,7 +236,7 @@ class Study:
     hypotheses: dict = field(default_factory=dict)
     # Evaluate each finished run's final weights once on the held-out test split
     # (:func:`~mvdepth.eval.evaluate.evaluate_checkpoints` with ``split="test"``) and record it
-    # in its row (:data:`TEST_FIELD`): the protocol's primary endpoint (docs/study-protocol.md).
+    # in its row (:attr:`RunResult.test`): the protocol's primary endpoint (docs/study-protocol.md).
     test_set: bool = False
     # At most this many test samples per set (None: the test split's own size,
     # :data:`mvdepth.validation.TEST_ITEMS` for synthetic data); for smoke tests only.
@@ -1096,17 +1096,10 @@ def hypotheses_table(
     ])  # fmt: skip
 
 
-TEST_FIELD = "test"
-"""The attribute of a :class:`RunResult` that holds its final checkpoint's test-set scores,
-``{metric: value}`` (or the value itself), once the results rows record them; absent or None
-in rows without them."""
-
-
 def _test_value(run: RunResult, metric: str) -> float | None:
-    recorded = getattr(run, TEST_FIELD, None)
-    if isinstance(recorded, Mapping):
-        recorded = recorded.get(metric)
-    return None if recorded is None else float(recorded)
+    """The run's final test ``metric`` (:attr:`RunResult.test`), None when not recorded."""
+    value = (run.test or {}).get(metric)
+    return None if value is None else float(value)
 
 
 def endpoint_values(
@@ -1114,7 +1107,7 @@ def endpoint_values(
 ) -> tuple[dict[str, dict[str, dict[int, float]]], str]:
     """The protocol's endpoint of each run, ``{setting: {pe: {seed: value}}}``, and the name
     of the set it comes from: the final checkpoint's test ``metric`` when every run with
-    scores has one recorded (:data:`TEST_FIELD`), else the final validation ``metric`` of
+    scores has one recorded (:attr:`RunResult.test`), else the final validation ``metric`` of
     every run (never a mix), labelled so."""
     scored = [r for r in runs if r.scores]
     tests = {id(r): _test_value(r, metric) for r in scored}

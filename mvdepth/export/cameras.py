@@ -18,23 +18,7 @@ Three sources are understood (:func:`read_cameras` picks one from the path), one
    model (:func:`write_colmap_text`).
 2. A nerfstudio ``transforms.json`` (:func:`read_nerfstudio`, :mod:`mvdepth.export.nerfstudio`).
 3. mvdepth's own camera JSON (:func:`read_cameras_json`, :mod:`mvdepth.export.camera_json`,
-   whose docstring gives every rule)::
-
-       {
-         "images": [
-           {
-             "name": "img0.png",
-             "extrinsics": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 2], [0, 0, 0, 1]],
-             "intrinsics": [[500, 0, 319.5], [0, 500, 239.5], [0, 0, 1]],
-             "width": 640,
-             "height": 480
-           }
-         ]
-       }
-
-   ``name`` is the image's file name (unique); ``extrinsics`` world-to-camera with OpenCV
-   axes, 4 rows or the first 3; ``intrinsics`` the integer-centred pixel ``K`` above;
-   ``width`` and ``height`` positive integers.
+   whose docstring gives the format and every rule).
 
 Only undistorted pinhole cameras are accepted. Every malformed or unsupported input raises
 :class:`CameraFormatError`, naming the file and the image or camera at fault.

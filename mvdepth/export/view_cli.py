@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 from mvdepth.export.viewer import MAX_POINTS_PER_VIEW, Scene, Viewer, write_sheets
-from mvdepth.utils.cli import one_line_errors
+from mvdepth.utils.cli import bounded_int, one_line_errors
 
 
 def load_scenes(args: argparse.Namespace) -> list[Scene]:
@@ -35,23 +34,6 @@ def load_scenes(args: argparse.Namespace) -> list[Scene]:
             args.dataset, args.root, args.split, args.index, args.views, tuple(args.size)
         )
     ]
-
-
-def bounded_int(low: int, high: int | None = None) -> Callable[[str], int]:
-    """An argparse ``type``: an integer in ``low``..``high`` (no upper bound if ``None``);
-    argparse then names the option in its one-line error."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if value < low or (high is not None and value > high):
-            span = f"{low}-{high}" if high is not None else f"at least {low}"
-            raise argparse.ArgumentTypeError(f"{value} is out of range ({span})")
-        return value
-
-    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:

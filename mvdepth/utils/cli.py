@@ -3,6 +3,7 @@ file, exit status 2; the traceback only with ``MVDEPTH_DEBUG=1`` (or for real bu
 
 from __future__ import annotations
 
+import argparse
 import errno
 import functools
 import os
@@ -77,3 +78,20 @@ def one_line_errors(prog: str) -> Callable[[F], F]:
         return wrapped  # type: ignore[return-value]
 
     return decorate
+
+
+def bounded_int(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An argparse ``type``: an integer in ``low``..``high`` (no upper bound if ``None``);
+    argparse then names the option in its one-line error."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low or (high is not None and value > high):
+            span = f"{low}-{high}" if high is not None else f"at least {low}"
+            raise argparse.ArgumentTypeError(f"{value} is out of range ({span})")
+        return value
+
+    return parse
