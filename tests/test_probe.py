@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from mvdepth.eval import probe
 from mvdepth.eval.probe import (
@@ -79,6 +80,73 @@ def test_batches_targets_and_motion_families():
             batch.viewmats.double(),
         )
         assert torch.allclose(batch.targets, expected, atol=1e-4)
+        # Routing "source": a query token's one key is its source token, a patch's is itself.
+        T = P + 1
+        keys = batch.key_index.view(16, S, T)
+        assert torch.equal(keys[:, :, 0], batch.source_view * T + 1 + batch.source_token)
+        assert torch.equal(
+            keys[:, :, 1:], torch.arange(S * T).view(S, T)[None, :, 1:].expand_as(keys[:, :, 1:])
+        )
+
+
+def test_camera_target_is_the_relative_camera():
+    config = replace(ProbeConfig(), target="camera")
+    batch = make_batch("joint", 8, torch.Generator().manual_seed(5), config)
+    b = torch.arange(8)[:, None]
+    relative = batch.viewmats.double() @ invert_extrinsics(
+        batch.viewmats[b, batch.source_view].double()
+    )
+    assert batch.targets.shape == (8, config.views, 12)
+    assert torch.allclose(batch.targets.view(8, -1, 3, 4), relative[..., :3, :], atol=1e-5)
+    # Acting on [x_j; 1] it gives the point target of the same scenes.
+    point = make_batch("joint", 8, torch.Generator().manual_seed(5), ProbeConfig())
+    lifted = torch.cat([batch.source_points, torch.ones(8, config.views, 1).double()], -1)
+    moved = (batch.targets.view(8, -1, 3, 4).double() @ lifted[..., None])[..., 0]
+    assert torch.allclose(moved, point.targets, atol=1e-5)
+    errors = baseline_errors(eval_batches("joint", replace(config, eval_scenes=256)))
+    assert errors["source"] is None and errors["chance"] <= errors["mean"] + 1e-9
+    model = ProbeModel(probe_encoding("gta"), config)
+    assert model(batch).shape == (8, config.views, 12)
+
+
+def test_source_routing_is_one_key_attention_and_shuts_qk_out():
+    config = ProbeConfig()
+    batch = make_batch("joint", 8, torch.Generator().manual_seed(6), config)
+    B, N = batch.features.shape[:2]
+    # The gather equals attention with a mask of one key per query (here for PRoPE).
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        model = ProbeModel(probe_encoding("prope"), config)
+    context, block = model.context(batch), model.blocks[0]
+    h = model.embed(batch.features)
+    q, k, v = block.qkv(h).view(B, N, 3, config.heads, -1).permute(2, 0, 3, 1, 4)
+    mask = torch.zeros(B, 1, N, N, dtype=torch.bool)
+    mask[torch.arange(B)[:, None], 0, torch.arange(N)[None], batch.key_index] = True
+    masked = context.decode(
+        F.scaled_dot_product_attention(*context.encode(q, k, v), attn_mask=mask)
+    )
+    routed = block.attend(h, context, batch.key_index)
+    assert torch.allclose(masked.transpose(1, 2).reshape(B, N, -1), routed, atol=1e-6)
+    # The negative control (camera in qk only) does not see the cameras, and is `none` exactly.
+    other = random_cameras("joint", 8, config.views, torch.Generator().manual_seed(7), config)
+    moved = replace(batch, viewmats=other.float())
+    outputs = {}
+    for name in ("none", "qk=P+2D;vo=none", "prope"):
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            net = ProbeModel(probe_encoding(name), config)
+        outputs[name] = net(batch), net(moved)
+    assert torch.equal(*outputs["qk=P+2D;vo=none"])
+    assert torch.equal(outputs["qk=P+2D;vo=none"][0], outputs["none"][0])
+    assert not torch.allclose(*outputs["prope"])
+    # With free routing the same control does see them (the leak of amendment 1).
+    free = replace(config, routing="free")
+    free_batch = make_batch("joint", 8, torch.Generator().manual_seed(6), free)
+    assert free_batch.key_index is None
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        net = ProbeModel(probe_encoding("qk=P+2D;vo=none"), free)
+    assert not torch.allclose(net(free_batch), net(replace(free_batch, viewmats=other.float())))
 
 
 def test_random_world_leaves_targets_but_not_cameras():
@@ -119,7 +187,12 @@ def test_a_few_steps_reduce_the_loss_for_gta():
     row = run_probe("gta", "joint", 0, config)
     first, last = row["curve"][0][1], row["curve"][-1][1]
     assert last < first < row["chance"] * 1.2 and not row["diverged"]
-    assert row["final_error"] == last and row["threshold"] == pytest.approx(0.1 * row["chance"])
+    assert row["final_val_error"] == last and row["final_error"] < row["chance"]
+    # The curve and threshold are the validation set's; the final error and chance the test's.
+    val = eval_batches("joint", config, "val")
+    assert row["threshold"] == pytest.approx(0.1 * probe.chance_error(val))
+    assert row["chance"] == pytest.approx(probe.chance_error(eval_batches("joint", config, "test")))
+    assert row["chance"] != pytest.approx(probe.chance_error(val), rel=1e-6)
 
 
 def test_grid_encodings_are_valid_and_bad_ones_refused():
@@ -166,6 +239,7 @@ def test_cli_one_line_and_json(tmp_path, capsys):
         (["--grid", "--out", "x", "--seeds", "a-b"], "--seeds must look like"),
         (["--steps", "0"], "--steps: must be an integer >= 1"),
         (["--threshold", "2"], "--threshold: must be a number in (0, 1)"),
+        (["--routing", "all"], "--routing: invalid choice: 'all'"),
     ],
 )
 def test_cli_bad_arguments_are_one_line(argv, message, capsys):
@@ -201,3 +275,20 @@ def test_grid_writes_rows_and_resumes(tmp_path, monkeypatch):
     monkeypatch.undo()
     resumed = run_grid(out, [0, 1], **{**kwargs, "encodings": ["gta"]})
     assert (resumed["ran"], resumed["skipped"]) == (1, 1)
+
+
+def test_grid_table_reports_the_protocol_comparisons(tmp_path):
+    encodings = ["prope", "dppe_dual", "dppe_tadd"]
+    result = run_grid(
+        tmp_path, [0, 1, 2], encodings=encodings, motions=["rotation", "joint"], config=TINY,
+        progress=None,
+    )  # fmt: skip
+    table = result["table"]
+    assert "### Pre-registered hypotheses: final held-out error" in table
+    rows = read_jsonl(tmp_path / "results.jsonl")
+    error = {(r["encoding"], r["motion"], r["seed"]): r["final_error"] for r in rows}
+    diff = [error["dppe_dual", "joint", s] - error["prope", "joint", s] for s in range(3)]
+    # H2 on joint: the paired mean difference, and Holm over 2 tests x 2 motions.
+    line = next(x for x in table.splitlines() if x.startswith("| H2 | joint |"))
+    assert f"{sum(diff) / 3:+.4f}" in line
+    assert "over the 4 difference tests" in table

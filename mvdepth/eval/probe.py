@@ -17,19 +17,31 @@ Task (one scene; ``docs/probe.md`` has the numbers):
 - The query token of view ``i`` holds the code of one patch token ``p`` of another view ``j``
   (the content key). Its target is that token's point expressed in view ``i``'s camera frame:
   ``x_i = R_i R_j^T (x_j - t_j) + t_i`` (:func:`transfer_points`, i.e. ``V_i V_j^-1 [x_j; 1]``).
-- The error is the root mean squared 3D distance ``sqrt(mean ||pred - x_i||^2)`` over the query
-  tokens of a fixed held-out set (its own seed, disjoint from every training seed).
+- Routing (``routing="source"``, the protocol's amendment 1): every token attends to exactly one
+  key, a query token to its source token, a patch token to itself. A softmax over one key is 1,
+  so the attention weights cannot depend on the cameras and the query-key stream cannot help:
+  camera information reaches the query only through the value-output stream. With
+  ``routing="free"`` (the task as first registered) every token attends to all, and a camera in
+  qk alone gets far below chance through camera-dependent attention weights.
+- Target ``point`` (default): view j's point seen from view i, above. Target ``camera``: the
+  relative camera ``V_i V_j^-1`` itself (its top ``3 x 4`` block).
+- The error is the root mean squared distance ``sqrt(mean ||pred - target||^2)`` over the query
+  tokens of a fixed held-out set: ``val`` for the curve and the steps to threshold, ``test`` for
+  the final error (each its own seed, disjoint from every training seed).
 
 No token feature depends on the cameras, so a model whose outputs ignore them can at best predict
 ``E[x_i | features] = E[R_i R_j^T] x_j + E[t_i - R_i R_j^T t_j]``, affine in ``x_j``: the
-*chance* error is the RMSE of the least-squares affine fit of ``x_i`` on ``x_j`` over the
+*chance* error is the RMSE of the least-squares affine fit of the target on ``x_j`` over the
 held-out set (:func:`chance_error`; the errors of predicting ``x_j`` and the mean are recorded
 too). GTA/PRoPE's value-output stream solves the task in one attention layer (values
 ``[x_j; 1]``, out ``= V_i V_j^-1 [x_j; 1]``).
 
 The model (:class:`ProbeModel`): a linear embedding, ``layers`` blocks of multi-head attention
-through :meth:`mvdepth.pe.PEContext.attention` plus an MLP (residual, no normalisation, which
-would rescale the points), and a linear read-out at the query tokens. Trained with Adam on the
+through :class:`mvdepth.pe.PEContext` plus an MLP (residual, no normalisation, which would
+rescale the points), and a linear read-out at the query tokens. The MLP lets the model undo a
+value-output transform that carries the camera injectively but not linearly (the paper's sense
+of "identifiable"); ``mlp=False`` asks for the transfer from linear maps alone, which a group
+representation such as GTA's or PRoPE's gives by construction. Trained with Adam on the
 mean squared error, fresh random batches every step (data seeded by the run's seed, model by the
 seed too: runs of one seed see the same batches whatever the encoding), warm-up then cosine
 decay. Steps to threshold: the first evaluation step (every ``eval_every`` steps) at which the
@@ -55,6 +67,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mvdepth.errors import UserError
+from mvdepth.eval.study import Hypotheses, Hypothesis, hypotheses_table
 from mvdepth.geometry.camera import invert_extrinsics, make_extrinsics, rotation_translation
 from mvdepth.pe import PEContext, parse_stream, resolve_encoding
 from mvdepth.pe.spec import EncodingSpec
@@ -63,6 +76,14 @@ from mvdepth.utils.markdown import markdown_table
 
 MOTIONS = ("rotation", "translation", "joint")
 WORLDS = ("first", "random")
+TARGETS = ("point", "camera")
+"""``point``: view j's point in view i's frame (3 numbers); ``camera``: the relative camera
+``V_i V_j^-1``, its top 3 x 4 block (12 numbers)."""
+ROUTINGS = ("source", "free")
+"""``source``: every token attends to exactly one key (a query token to its source token, a patch
+token to itself), so the attention weights are identically 1 and the query-key stream cannot
+carry the camera; ``free``: ordinary attention over every token (the task before the protocol's
+amendment 1, in which a camera in qk alone gets far below chance)."""
 
 GRID_ENCODINGS = (
     "none",
@@ -79,9 +100,10 @@ GRID_ENCODINGS = (
 """The grid of ``docs/study-protocol.md``: the presets, the vo ablations (qk ``P+2D``) and the
 negative control without a camera in vo (``qk=P+2D;vo=none``, beside ``none``)."""
 
-EVAL_ENTROPY = 0x9E0B_E5E7
-"""Entropy of the held-out set's seed; training streams use the run's seed with another spawn
-key, so the two never coincide."""
+EVAL_ENTROPY = {"val": 0x9E0B_E5E7, "test": 0x7E57_0B5E}
+"""Entropy of the held-out sets' seeds: ``val`` (the curve, steps to threshold, and the task's
+design), ``test`` (the final error, evaluated once after training). Training streams use the
+run's seed with another spawn key, so none of them coincide."""
 
 IMAGE_SIZE = (24, 32)
 INTRINSICS = ((28.0, 0.0, 16.5), (0.0, 26.0, 11.0), (0.0, 0.0, 1.0))
@@ -103,9 +125,9 @@ class ProbeConfig:
     width: int = 64
     heads: int = 2
     layers: int = 2
-    mlp: bool = False
+    mlp: bool = True
     batch: int = 64
-    steps: int = 1500
+    steps: int = 1000
     lr: float = 3e-3
     warmup: int = 100
     eval_every: int = 100
@@ -114,6 +136,8 @@ class ProbeConfig:
     rotation_deg: float = 60.0
     centre_std: float = 1.0
     world: str = "first"
+    target: str = "point"
+    routing: str = "source"
 
     def check(self) -> None:
         for name in (
@@ -135,8 +159,10 @@ class ProbeConfig:
             )
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ProbeError(f"lr must be a positive number, got {self.lr}")
-        if self.world not in WORLDS:
-            raise ProbeError(f"world must be one of {', '.join(WORLDS)}, got {self.world!r}")
+        for name, allowed in (("world", WORLDS), ("target", TARGETS), ("routing", ROUTINGS)):
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ProbeError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
 
     @property
     def head_dim(self) -> int:
@@ -145,6 +171,10 @@ class ProbeConfig:
     @property
     def tokens_per_view(self) -> int:
         return 1 + self.grid[0] * self.grid[1]
+
+    @property
+    def target_dim(self) -> int:
+        return 3 if self.target == "point" else 12
 
     def as_row(self) -> dict:
         row = asdict(self)
@@ -217,7 +247,10 @@ class ProbeBatch:
     ``intrinsics``: ``(B, S, 4, 4)``, ``(B, S, 3, 3)`` float32; ``points``: ``(B, S, P, 3)`` patch
     points, each in its view's frame; ``source_view``, ``source_token``: ``(B, S)`` which view
     ``j`` and patch ``p`` the query of view ``i`` asks for; ``source_points``: ``(B, S, 3)`` that
-    patch's point ``x_j``; ``targets``: ``(B, S, 3)`` ``x_i``."""
+    patch's point ``x_j``; ``targets``: ``(B, S, target_dim)``, ``x_i`` (target ``point``) or
+    the relative camera ``V_i V_j^-1``'s top ``3 x 4`` block, row-major (target ``camera``);
+    ``key_index``: ``(B, S * T)`` the one token each token attends to with routing ``source``
+    (``None`` with routing ``free``)."""
 
     features: Tensor
     viewmats: Tensor
@@ -227,6 +260,7 @@ class ProbeBatch:
     source_token: Tensor
     source_points: Tensor
     targets: Tensor
+    key_index: Tensor | None
 
 
 def make_batch(
@@ -246,13 +280,22 @@ def make_batch(
     source_token = torch.randint(0, P, (scenes, S), generator=generator)
     b = torch.arange(scenes)[:, None]
     source_points = points[b, source_view, source_token]  # (B, S, 3)
-    targets = transfer_points(source_points, viewmats[b, source_view], viewmats)
+    if config.target == "point":
+        targets = transfer_points(source_points, viewmats[b, source_view], viewmats)
+    else:
+        relative = viewmats @ invert_extrinsics(viewmats[b, source_view])
+        targets = relative[..., :3, :].reshape(scenes, S, 12)
     query = torch.zeros(scenes, S, 1, C + 4)
     query[..., :C] = codes[b, source_view, source_token].unsqueeze(2)
     query[..., -1] = 1.0
     patches = torch.cat([codes, points.float(), torch.zeros(scenes, S, P, 1)], dim=-1)
     features = torch.cat([query, patches], dim=2).view(scenes, S * (P + 1), C + 4)
     intrinsics = torch.tensor(INTRINSICS).expand(scenes, S, 3, 3).contiguous()
+    key_index = None
+    if config.routing == "source":  # patches see themselves, query i sees its source token
+        T = P + 1
+        key_index = torch.arange(S * T).repeat(scenes, 1)
+        key_index[:, ::T] = source_view * T + 1 + source_token
     return ProbeBatch(
         features=features,
         viewmats=viewmats.float(),
@@ -262,6 +305,7 @@ def make_batch(
         source_token=source_token,
         source_points=source_points,
         targets=targets,
+        key_index=key_index,
     )
 
 
@@ -275,27 +319,33 @@ def train_generator(seed: int, motion: str) -> torch.Generator:
     return _generator(seed, (MOTIONS.index(motion), 1))
 
 
-def eval_batches(motion: str, config: ProbeConfig, chunk: int = 256) -> list[ProbeBatch]:
-    """The fixed held-out set of a motion family (``config.eval_scenes`` scenes)."""
-    generator = _generator(EVAL_ENTROPY, (MOTIONS.index(motion), 0))
+def eval_batches(
+    motion: str, config: ProbeConfig, split: str = "val", chunk: int = 256
+) -> list[ProbeBatch]:
+    """A fixed held-out set of a motion family (``config.eval_scenes`` scenes): ``split`` is
+    ``"val"`` or ``"test"`` (:data:`EVAL_ENTROPY`)."""
+    if split not in EVAL_ENTROPY:
+        raise ProbeError(f"split must be one of {', '.join(EVAL_ENTROPY)}, got {split!r}")
+    generator = _generator(EVAL_ENTROPY[split], (MOTIONS.index(motion), 0))
     sizes = [
         min(chunk, config.eval_scenes - start) for start in range(0, config.eval_scenes, chunk)
     ]
     return [make_batch(motion, n, generator, config) for n in sizes]
 
 
-def baseline_errors(batches: Sequence[ProbeBatch]) -> dict[str, float]:
+def baseline_errors(batches: Sequence[ProbeBatch]) -> dict[str, float | None]:
     """Camera-free predictors on ``batches``, as RMSE: ``chance`` (least-squares affine fit of
-    ``x_i`` on ``x_j``: the best any camera-free predictor does, up to the fit's sampling error),
-    ``source`` (predict ``x_j``), ``mean`` (predict the mean target)."""
+    the target on ``x_j``: the best any camera-free predictor does, up to the fit's sampling
+    error), ``source`` (predict ``x_j``; None for the ``camera`` target), ``mean`` (predict the
+    mean target)."""
     source = torch.cat([b.source_points.reshape(-1, 3) for b in batches]).double()
-    target = torch.cat([b.targets.reshape(-1, 3) for b in batches]).double()
+    target = torch.cat([b.targets.flatten(0, -2) for b in batches]).double()
     design = torch.cat([source, torch.ones(len(source), 1, dtype=source.dtype)], dim=1)
     fit = torch.linalg.lstsq(design, target).solution
     rmse = lambda pred: float(((pred - target) ** 2).sum(-1).mean().sqrt())  # noqa: E731
     return {
         "chance": rmse(design @ fit),
-        "source": rmse(source),
+        "source": rmse(source) if target.shape[-1] == 3 else None,
         "mean": rmse(target.mean(0, keepdim=True)),
     }
 
@@ -349,17 +399,29 @@ class _Block(nn.Module):
             else None
         )
 
-    def forward(self, h: Tensor, context: PEContext) -> Tensor:
+    def forward(self, h: Tensor, context: PEContext, key_index: Tensor | None) -> Tensor:
+        h = h + self.out(self.attend(h, context, key_index))
+        return h if self.mlp is None else h + self.mlp(h)
+
+    def attend(self, h: Tensor, context: PEContext, key_index: Tensor | None) -> Tensor:
+        """``(B, N, W)`` attention output before the output projection; ``key_index``
+        ``(B, N)``: each token's one key (routing ``source``), or None for full attention."""
         B, N, W = h.shape
         q, k, v = self.qkv(h).view(B, N, 3, self.heads, W // self.heads).permute(2, 0, 3, 1, 4)
-        attended = context.attention(q, k, v).transpose(1, 2).reshape(B, N, W)
-        h = h + self.out(attended)
-        return h if self.mlp is None else h + self.mlp(h)
+        if key_index is None:
+            attended = context.attention(q, k, v)
+        else:
+            # One key per query: the softmax (of any score grouping) is exactly 1 on it, so
+            # attention is a gather of the encoded values; q and k cannot matter.
+            _, _, v = context.encode(q, k, v)
+            index = key_index[:, None, :, None].expand(B, self.heads, N, v.shape[-1])
+            attended = context.decode(v.gather(2, index))
+        return attended.transpose(1, 2).reshape(B, N, W)
 
 
 class ProbeModel(nn.Module):
     """Embedding, ``layers`` attention + MLP blocks with the encoding, read-out at the query
-    tokens; ``forward(batch) -> (B, S, 3)``."""
+    tokens; ``forward(batch) -> (B, S, target_dim)``."""
 
     def __init__(self, spec: EncodingSpec, config: ProbeConfig):
         super().__init__()
@@ -369,7 +431,7 @@ class ProbeModel(nn.Module):
         self.blocks = nn.ModuleList(
             _Block(config.width, config.heads, config.mlp) for _ in range(config.layers)
         )
-        self.head = nn.Linear(config.width, 3)
+        self.head = nn.Linear(config.width, config.target_dim)
 
     def context(self, batch: ProbeBatch, validate: bool = False) -> PEContext:
         return PEContext(
@@ -387,7 +449,7 @@ class ProbeModel(nn.Module):
         context = self.context(batch)
         h = self.embed(batch.features)
         for block in self.blocks:
-            h = block(h, context)
+            h = block(h, context, batch.key_index)
         B, S, T = h.shape[0], self.config.views, self.config.tokens_per_view
         return self.head(h.view(B, S, T, -1)[:, :, 0])
 
@@ -417,7 +479,11 @@ def run_probe(
     qk: str | None = None,
     vo: str | None = None,
 ) -> dict:
-    """Train and evaluate one probe run; returns its result row (see :func:`format_result`)."""
+    """Train and evaluate one probe run; returns its result row (see :func:`format_result`).
+
+    The curve (every ``eval_every`` steps) and the steps to threshold are read on the ``val``
+    set; ``final_error`` is the final model's error on the ``test`` set, evaluated once, beside
+    that set's camera-free baselines (``chance``, ``source_error``, ``mean_error``)."""
     config = config or ProbeConfig()
     config.check()
     spec = probe_encoding(encoding, qk, vo)
@@ -429,9 +495,8 @@ def run_probe(
         spec.check_head_dim(config.head_dim)
     except ValueError as error:
         raise ProbeError(f"{error} (head dim = width / heads)") from None
-    held_out = eval_batches(motion, config)
-    baselines = baseline_errors(held_out)
-    threshold = config.threshold * baselines["chance"]
+    held_out = eval_batches(motion, config, "val")
+    threshold = config.threshold * chance_error(held_out)
     generator = train_generator(seed, motion)
     with torch.random.fork_rng():
         torch.manual_seed(seed)
@@ -466,13 +531,16 @@ def run_probe(
             curve.append([step, error])
             if reached is None and error <= threshold:
                 reached = step
+    test = eval_batches(motion, config, "test")
+    baselines = baseline_errors(test)
     return {
         "encoding": encoding_label(spec),
         "qk": str(spec.qk),
         "vo": str(spec.vo),
         "motion": motion,
         "seed": seed,
-        "final_error": curve[-1][1],
+        "final_error": math.nan if diverged else evaluate(model, test),
+        "final_val_error": curve[-1][1],
         "chance": baselines["chance"],
         "source_error": baselines["source"],
         "mean_error": baselines["mean"],
@@ -614,9 +682,22 @@ def _mean_std(values: list[float]) -> str:
     return f"{np.mean(values):.4f} ± {np.std(values, ddof=1):.4f}"
 
 
+PROBE_HYPOTHESES = Hypotheses(
+    tests=(
+        Hypothesis("H2", "dppe_dual", "prope", equivalence=True),
+        Hypothesis("H3", "dppe_tadd", "prope", equivalence=True),
+    ),
+    equivalence_margin=0.02,
+)
+"""The protocol's probe comparisons, per motion family: Holm over the six difference tests and,
+separately, the six TOSTs at +-2 % of PRoPE's mean final error."""
+
+
 def grid_table(rows: Sequence[Mapping], encodings: Sequence[str], motions: Sequence[str]) -> str:
     """Markdown: final error (mean ± std over seeds, n) per encoding x motion, the chance error
-    of each motion, and how many seeds reached the threshold (median steps)."""
+    of each motion, how many seeds reached the threshold (median steps), and the protocol's
+    comparisons (:data:`PROBE_HYPOTHESES`, paired by seed, per motion) when the grid has
+    their encodings."""
     by_cell: dict[tuple[str, str], list[Mapping]] = {}
     for row in rows:
         by_cell.setdefault((row["encoding"], row["motion"]), []).append(row)
@@ -649,5 +730,18 @@ def grid_table(rows: Sequence[Mapping], encodings: Sequence[str], motions: Seque
             "",
             markdown_table(["encoding", *motions], steps_rows),
             "",
+            *_comparisons(rows, motions),
         ]
     )
+
+
+def _comparisons(rows: Sequence[Mapping], motions: Sequence[str]) -> list[str]:
+    needed = {name for h in PROBE_HYPOTHESES.tests for name in (h.encoding, h.reference)}
+    if not needed <= {row["encoding"] for row in rows}:
+        return []
+    values: dict[str, dict[str, dict[int, float]]] = {m: {} for m in motions}
+    for row in rows:
+        if row["motion"] in values:
+            by_seed = values[row["motion"]].setdefault(row["encoding"], {})
+            by_seed[row["seed"]] = row["final_error"]
+    return [hypotheses_table(values, PROBE_HYPOTHESES, source="final held-out error")]

@@ -4,7 +4,7 @@
     mvdepth-probe --qk P+2D --vo Rt --motion translation --seed 3   # an ablation point
     mvdepth-probe --encoding gta --vo none --motion joint           # a preset with vo replaced
     mvdepth-probe --encoding prope --json runs/probe.jsonl          # also append the JSON row
-    mvdepth-probe --grid --seeds 0-9 --jobs 2 --out runs/probe      # the pre-registered grid
+    mvdepth-probe --grid --jobs 2 --out runs/probe                   # the pre-registered grid
 
 One run ends with one line, ``probe: <encoding> <motion> seed <s>: final error <x> (chance <c>),
 steps to <threshold>: <n|never>`` (the threshold is ``--threshold`` x chance, 0.1 by default).
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--vo", help="replace the value-output stream, e.g. Rt, KRt, R, t, none")
     parser.add_argument("--motion", default="joint", help="rotation, translation or joint")
     parser.add_argument("--seed", type=bounded_int(0), default=0)
-    parser.add_argument("--steps", type=positive_int, help="training steps (default 1500)")
+    parser.add_argument("--steps", type=positive_int, help="training steps (default 1000)")
     parser.add_argument("--lr", type=positive_float, help="Adam learning rate (default 3e-3)")
     parser.add_argument("--batch", type=positive_int, help="scenes per step (default 64)")
     parser.add_argument("--views", type=positive_int, help="views per scene (default 2)")
@@ -74,9 +74,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--world", choices=("first", "random"), help="world frame: view 0's (default) or random"
     )
+    parser.add_argument(
+        "--target", choices=("point", "camera"),
+        help="point: view j's point in view i's frame (default); camera: V_i V_j^-1",
+    )  # fmt: skip
+    parser.add_argument(
+        "--routing", choices=("source", "free"),
+        help="source: each token attends to one key, so qk cannot matter (default); "
+        "free: full attention (before the protocol's amendment 1)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--mlp", action=argparse.BooleanOptionalAction, default=None,
+        help="an MLP after each attention (default on; --no-mlp: attention and linear maps only)",
+    )  # fmt: skip
     parser.add_argument("--json", type=Path, help="append the result as a JSON row to this file")
     parser.add_argument("--grid", action="store_true", help="run the grid (needs --out)")
-    parser.add_argument("--seeds", default="0-9", help="grid seeds, e.g. 0-9 or 0,3 (0-9)")
+    parser.add_argument(
+        "--seeds", default="10-19", help="grid seeds, e.g. 10-19 or 0,3 (10-19: the protocol's)"
+    )
     parser.add_argument("--jobs", type=positive_int, default=1, help="grid runs at a time")
     parser.add_argument("--out", type=Path, help="grid folder: results.jsonl, table.md")
     parser.add_argument(
@@ -105,6 +120,7 @@ def main(argv: list[str] | None = None) -> None:
         name: getattr(args, name)
         for name in (
             "steps", "lr", "batch", "views", "eval_every", "eval_scenes", "threshold", "world",
+            "target", "routing", "mlp",
         )
         if getattr(args, name) is not None
     }  # fmt: skip
