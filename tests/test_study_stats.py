@@ -9,6 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy import stats as scipy_stats
 
+from mvdepth.errors import UserError
 from mvdepth.eval.stats import holm, paired_difference, tost, verdict
 from mvdepth.eval.study import (
     Hypotheses,
@@ -21,6 +22,8 @@ from mvdepth.eval.study import (
     evaluate_hypotheses,
     hypotheses_table,
     parse_hypotheses,
+    select_levels,
+    selection_table,
 )
 
 RNG = np.random.default_rng(0)
@@ -450,3 +453,65 @@ def test_a_study_writes_its_hypotheses_table(tmp_path):
         f"{h1a.mean:+.4f} [{h1a.ci[0]:+.4f}, {h1a.ci[1]:+.4f}] (t = {h1a.t:+.1f})"
         in (hypotheses[0])
     )
+
+
+def test_pe_overrides_give_each_encoding_its_own_setting(tmp_path):
+    """The protocol's reporting grids: every encoding at its own tuned learning rate, per
+    factor level; they come last, so they win over the study's and the factor's overrides."""
+    preset = tmp_path / "report.yaml"
+    preset.write_text(
+        "experiment: study_small\npes: [rope, prope]\nseeds: [0]\n"
+        "overrides: [train.lr=1e-2]\n"
+        "factors:\n  setting:\n    orbit: [data.train.0.options.trajectory=orbit]\n"
+        "    lookat: [data.train.0.options.trajectory=lookat]\n"
+        "pe_overrides:\n"
+        "  rope: [train.lr=3e-3]\n"
+        "  prope: {setting=orbit: [train.lr=1e-3], setting=lookat: [train.lr=3e-4]}\n"
+    )
+    study = Study.load(preset)
+    assert study.groups == ["setting=orbit", "setting=lookat"]
+    lr = {(r.group, r.pe): r.config["train"]["lr"] for r in study.runs(tmp_path / "out")}
+    assert lr == {
+        ("setting=orbit", "rope"): 3e-3, ("setting=orbit", "prope"): 1e-3,
+        ("setting=lookat", "rope"): 3e-3, ("setting=lookat", "prope"): 3e-4,
+    }  # fmt: skip
+    text = preset.read_text()
+    bad = {
+        "gta": text.replace("  rope: [train", "  gta: [train"),
+        "needs exactly the groups": text.replace(", setting=lookat: [train.lr=3e-4]", ""),
+        "a list of overrides": text.replace("rope: [train.lr=3e-3]", "rope: train.lr=3e-3"),
+        "train.nope": text.replace("rope: [train.lr=3e-3]", "rope: [train.nope=1]"),
+    }
+    for message, broken in bad.items():
+        preset.write_text(broken)
+        with pytest.raises(UserError, match=message):
+            Study.load(preset)
+
+
+def test_select_levels_follows_the_protocols_rule():
+    """Lowest final validation value; a level within the tie fraction of the best ties, and of
+    tied levels the earliest listed (the lowest learning rate) wins; no choice from part of a
+    sweep."""
+    levels = ["3e-4", "1e-3", "3e-3"]
+    finals = {"rope": [3.10, 3.03, 2.90], "prope": [1.7796, 1.7878, 1.90], "gta": [2.0, 1.5]}
+    runs = [
+        fake_result(pe, 100, value, {"lr": level})
+        for pe, values in finals.items()
+        for level, value in zip(levels, values, strict=False)
+    ]
+    chosen = select_levels(runs, "lr", levels, tie=0.005)
+    assert chosen[("all", "rope")][0] == "3e-3"  # clearly best
+    assert chosen[("all", "prope")][0] == "3e-4"  # best outright
+    assert chosen[("all", "gta")] == (None, {"3e-4": 2.0, "1e-3": 1.5})  # one run missing
+    # Now 1e-3 (1.7878) is the best and 3e-4 (1.7900) within 0.5 % of it: the tie goes to the
+    # earlier 3e-4; without a tie band 1e-3 wins.
+    runs[3] = fake_result("prope", 100, 1.7900, {"lr": "3e-4"})
+    assert select_levels(runs, "lr", levels, tie=0.005)[("all", "prope")][0] == "3e-4"
+    assert select_levels(runs, "lr", levels, tie=0.0)[("all", "prope")][0] == "1e-3"
+    table = selection_table(runs, "lr", levels, 0.005)
+    assert "| prope | 1.7900 | 1.7878 | 1.9000 | 3e-4 |" in table
+    assert "| gta | 2.0000 | 1.5000 | - | (waiting for 1 runs) |" in table
+    # Per level of another factor, separately.
+    other = [fake_result("rope", 100, v, {"setting": "lookat", "lr": lv})
+             for lv, v in zip(levels, [1.0, 2.0, 3.0], strict=True)]  # fmt: skip
+    assert select_levels(other, "lr", levels)[("setting=lookat", "rope")][0] == "3e-4"

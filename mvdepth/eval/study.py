@@ -28,7 +28,10 @@ compared with its first, per encoding, paired by seed (:func:`level_contrasts`).
 difference of an encoding and a reference with its confidence interval and t test, some also a
 test of equivalence (TOST), Holm-corrected per family, with the protocol's verdict
 (:func:`evaluate_hypotheses`, :func:`hypotheses_table`; the statistics in
-:mod:`mvdepth.eval.stats`).
+:mod:`mvdepth.eval.stats`). A tuning grid's ``select`` names its tuned factor and tie rule, and
+the table adds the level chosen per encoding (:func:`select_levels`); a reporting grid's
+``pe_overrides`` gives each encoding (per factor level) its own overrides, e.g. its tuned
+learning rate.
 
 Failure behaviour: the results file is read strictly (:func:`read_record`): a line that is not
 JSON, or not a row of this tool, raises :class:`StudyRecordError` naming the file and the line,
@@ -241,9 +244,21 @@ class Study:
     # At most this many test samples per set (None: the test split's own size,
     # :data:`mvdepth.validation.TEST_ITEMS` for synthetic data); for smoke tests only.
     test_items: int | None = None
+    # Training overrides of one encoding, after every other override (the protocol's tuned
+    # learning rate per encoding): {pe: [overrides]} for every factor level, or
+    # {pe: {group: [overrides]}} per combination of factor levels (a group is "setting=orbit",
+    # "a=x/b=y": see RunSpec.group), every group of the grid named.
+    pe_overrides: dict = field(default_factory=dict)
+    # A tuning grid's rule, {factor, tie}: per encoding (and levels of the other factors) the
+    # level of ``factor`` with the lowest final validation metric, a tie within the fraction
+    # ``tie`` of the best going to the earliest level in the preset's order (select_levels).
+    select: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         parse_hypotheses(self.hypotheses)  # a bad one fails here, before any run starts
+        self._check_pe_overrides()
+        if self.select:
+            _parse_select(self.select, self.factors)
         if self.design:
             check_design(self.design)
         for factor in self.contrasts:
@@ -299,7 +314,59 @@ class Study:
         data["overrides"] = [*data.get("overrides", []), *training]
         study = cls(**data)
         compose([f"experiment={study.experiment}", *study.overrides])  # raises naming a bad one
+        extras = {
+            tuple(study.extra_overrides(pe, group))
+            for pe in study.pe_overrides
+            for group in study.groups
+        }
+        for extra in extras - {()}:
+            compose([f"experiment={study.experiment}", *study.overrides, *extra])
         return study
+
+    @property
+    def groups(self) -> list[str]:
+        """The grid's combinations of factor levels (:attr:`RunSpec.group`), ``["all"]``
+        without factors."""
+        names = list(self.factors)
+        return [
+            _group(dict(zip(names, combination, strict=True)))
+            for combination in itertools.product(*(list(self.factors[n]) for n in names))
+        ]
+
+    def extra_overrides(self, pe: str, group: str) -> list[str]:
+        """The :attr:`pe_overrides` of encoding ``pe`` in factor-level group ``group``."""
+        extra = self.pe_overrides.get(pe, [])
+        return list(extra[group] if isinstance(extra, Mapping) else extra)
+
+    def _check_pe_overrides(self) -> None:
+        if not isinstance(self.pe_overrides, Mapping):
+            raise StudyError(
+                f"pe_overrides: a mapping {{pe: [overrides]}}, got {self.pe_overrides!r}"
+            )
+        labels = [_pe_overrides(pe)[0] for pe in self.pes]
+        unknown = sorted(set(self.pe_overrides) - set(labels))
+        if unknown:
+            raise StudyError(f"pe_overrides: {unknown} are not encodings of the grid {labels}")
+        groups = self.groups
+
+        def check_list(value, where: str) -> None:
+            if not isinstance(value, list) or not all(isinstance(o, str) for o in value):
+                raise StudyError(f"{where}: a list of overrides, got {value!r}")
+
+        for pe, extra in self.pe_overrides.items():
+            if not isinstance(extra, Mapping):
+                check_list(extra, f"pe_overrides.{pe}")
+                continue
+            missing = [g for g in groups if g not in extra]
+            unknown = sorted(set(extra) - set(groups))
+            if missing or unknown:
+                raise StudyError(
+                    f"pe_overrides.{pe}: needs exactly the groups {groups}"
+                    + (f"; missing {missing}" if missing else "")
+                    + (f"; unknown {unknown}" if unknown else "")
+                )
+            for group, value in extra.items():
+                check_list(value, f"pe_overrides.{pe}.{group}")
 
     @property
     def hypothesis_plan(self) -> Hypotheses | None:
@@ -323,6 +390,7 @@ class Study:
                     overrides = [
                         f"experiment={self.experiment}", *pe_overrides, f"seed={seed}",
                         f"run_dir={run_dir}", "resume=auto", *self.overrides, *factor_overrides,
+                        *self.extra_overrides(label, _group(levels)),
                     ]  # fmt: skip
                     runs.append(RunSpec(label, seed, levels, overrides, run_dir))
         return runs
@@ -618,6 +686,11 @@ def run_study(
         table += "\n" + factorial_effects(done, study.design, study.metric)
     for factor in study.contrasts:
         table += "\n" + level_contrasts(done, factor, list(study.factors[factor]), study.metric)
+    if study.select:
+        factor, tie = _parse_select(study.select, study.factors)
+        table += "\n" + selection_table(
+            done, factor, list(study.factors[factor]), tie, study.metric
+        )
     if (plan := study.hypothesis_plan) is not None:
         values, source = endpoint_values(done, study.metric)
         table += "\n" + hypotheses_table(values, plan, source=source)
@@ -791,6 +864,80 @@ def level_contrasts(
                     "",
                 ]
     return "\n".join(lines)
+
+
+def _parse_select(select, factors: Mapping) -> tuple[str, float]:
+    """``(factor, tie)`` of a preset's ``select``, checked."""
+    if not isinstance(select, Mapping) or set(select) - {"factor", "tie"} or "factor" not in select:
+        raise StudyError(f"select: a mapping {{factor, tie}}, got {select!r}")
+    factor, tie = select["factor"], select.get("tie", 0.0)
+    if len(factors.get(factor, {})) < 2:
+        raise StudyError(
+            f"select: {factor!r} is not a factor of two or more levels (factors: {sorted(factors)})"
+        )
+    if isinstance(tie, bool) or not isinstance(tie, (int, float)) or not 0 <= tie < 1:
+        raise StudyError(f"select: tie must be a fraction in [0, 1), got {tie!r}")
+    return str(factor), float(tie)
+
+
+def select_levels(
+    runs: Sequence[RunResult], factor: str, levels: Sequence[str], tie: float = 0.0
+) -> dict[tuple[str, str], tuple[str | None, dict[str, float]]]:
+    """A tuning grid's choice of ``factor``'s level per encoding.
+
+    Args:
+        runs: Finished runs with scores (their final validation metric is read; several seeds
+            of a level are averaged).
+        factor: The tuned factor (e.g. ``lr``).
+        levels: Its levels in the preset's order (the protocol lists learning rates ascending,
+            so "earliest" is "lowest").
+        tie: A level within ``tie`` (a fraction) of the best value counts as tied with it; of
+            tied levels the earliest is chosen.
+
+    Returns:
+        ``{(group of the other factors, pe): (chosen level, {level: final value})}``; the chosen
+        level is None until every level of that encoding has a finished run (no choice is made
+        from part of the sweep).
+    """
+    finals: dict[tuple[str, str], dict[str, list[float]]] = {}
+    for r in runs:
+        if r.scores and factor in r.levels:
+            rest = _group({k: v for k, v in r.levels.items() if k != factor})
+            by_level = finals.setdefault((rest, r.pe), {})
+            by_level.setdefault(r.levels[factor], []).append(r.scores[max(r.scores)])
+    chosen = {}
+    for key, by_level in finals.items():
+        means = {lv: float(np.mean(by_level[lv])) for lv in levels if lv in by_level}
+        level = None
+        if len(means) == len(levels):
+            best = min(means.values())
+            level = next(lv for lv in levels if means[lv] <= best + tie * abs(best))
+        chosen[key] = (level, means)
+    return chosen
+
+
+def selection_table(
+    runs: Sequence[RunResult], factor: str, levels: Sequence[str], tie: float, metric: str = "l1"
+) -> str:
+    """Markdown: :func:`select_levels` as a table, per encoding the final validation ``metric``
+    at each level and the chosen level."""
+    rows = []
+    for (rest, pe), (level, means) in select_levels(runs, factor, levels, tie).items():
+        cells = [f"{means[lv]:.4f}" if lv in means else "-" for lv in levels]
+        where = [] if rest == "all" else [rest]
+        rows.append([*where, pe, *cells, level or f"(waiting for {len(levels) - len(means)} runs)"])
+    with_rest = any(rest != "all" for rest, _ in select_levels(runs, factor, levels, tie))
+    headers = [*(["group"] if with_rest else []), "PE", *(f"{factor}={lv}" for lv in levels),
+               f"chosen {factor}"]  # fmt: skip
+    return "\n".join([
+        f"### Selected {factor} (final validation {metric})\n",
+        markdown_table(headers, rows),
+        "",
+        f"Per encoding: the level with the lowest final validation {metric}; a level within "
+        f"{100 * tie:g} % of the best ties with it, and of tied levels the earliest listed "
+        f"({', '.join(levels)}) is chosen.",
+        "",
+    ])  # fmt: skip
 
 
 def _mean_std(values: np.ndarray) -> str:

@@ -14,3 +14,4 @@ factors:
 metric: l1
 ema: 0
 overrides: [data.train.0.options.trajectory=lookat, data.val.0.options.trajectory=lookat]
+select: {factor: lr, tie: 0.005}   # the protocol's rule: the table names each encoding's rate

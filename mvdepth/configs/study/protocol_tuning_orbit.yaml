@@ -13,3 +13,4 @@ factors:
     '3e-3': [train.lr=3e-3]
 metric: l1
 ema: 0
+select: {factor: lr, tie: 0.005}   # the protocol's rule: the table names each encoding's rate
