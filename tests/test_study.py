@@ -519,11 +519,18 @@ def test_a_study_with_a_test_set_records_it_and_tests_its_hypotheses_on_it(tmp_p
             r for r in read_jsonl(out / row["run"] / "eval-test" / "results.jsonl")
             if r.get("units") == "normalised" and "dataset" in r
         ]  # fmt: skip
-        assert [r["split"] for r in evaluated] == ["test"]
-        assert test["l1"] == pytest.approx(evaluated[0]["l1"])
+        assert [r["split"] for r in evaluated] == ["test", "test"]
+        by_alignment = {r["settings"]["alignment"]: r["l1"] for r in evaluated}
+        assert test["l1"] == pytest.approx(by_alignment["none"])
+        assert test["l1_scene"] == pytest.approx(by_alignment["scene"])  # secondary endpoint
+        assert test["l1"] != pytest.approx(test["l1_scene"])
         assert test["l1"] != pytest.approx(row["scores"][-1][1])  # not the validation value
     table = (out / "table.md").read_text()
     assert "### Pre-registered hypotheses: final test l1" in table
+    prope = [r["test"] for r in rows if r["pe"] == "prope"]
+    l1, scene = (np.array([t[k] for t in prope]) for k in ("l1", "l1_scene"))
+    cells = f"| prope | 2 | {l1.mean():.4f} ± {l1.std(ddof=1):.4f} | "
+    assert cells + f"{scene.mean():.4f} ± {scene.std(ddof=1):.4f} | 6 |" in table
     by_seed = {(r["pe"], r["seed"]): r["test"]["l1"] for r in rows}
     mean = np.mean([by_seed["prope", s] - by_seed["rope", s] for s in (0, 1)])
     assert f"| H1a | prope - rope | 2 | {mean:+.4f} |" in table

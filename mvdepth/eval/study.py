@@ -559,22 +559,62 @@ def collect_result(
     )  # fmt: skip
 
 
+SCENE_ALIGNED = "{metric}_scene"
+"""The key of a test row's secondary endpoint: ``metric`` after per-sample median scaling
+(alignment ``scene``: one scale for all views of a sample), which reads shape apart from
+scale."""
+
+
 def test_result(weights: Path, metric: str, items: int | None = None) -> dict:
     """``weights`` (a run's ``model.safetensors``) on the held-out test split, evaluated once
     (a re-run reads the cached rows of ``<run>/eval-test``): ``{metric: value of the
-    normalised-scale row, "samples": n, "split": "test"}``, the mean over the run's test sets
-    weighted by their samples when it has several; ``items`` caps the samples per set."""
+    normalised-scale row, "<metric>_scene": the same after per-sample median scaling,
+    "samples": n, "split": "test"}``, each the mean over the run's test sets weighted by their
+    samples when it has several; ``items`` caps the samples per set."""
     from mvdepth.eval.evaluate import eval_dir
 
-    rows = evaluate_checkpoints(
-        [weights], eval_dir(weights, "test"), items=items, units=("normalised",), split="test"
-    )
-    rows = [r for r in rows if "dataset" in r and r["units"] == "normalised"]
-    if not rows:
-        raise StudyError(f"{weights}: the test-set evaluation returned no row")
-    samples = sum(int(r["samples"]) for r in rows)
-    value = sum(float(r[metric]) * int(r["samples"]) for r in rows) / samples
-    return {metric: value, "samples": samples, "split": "test"}
+    result: dict = {}
+    for alignment, key in (("none", metric), ("scene", SCENE_ALIGNED.format(metric=metric))):
+        rows = evaluate_checkpoints(
+            [weights], eval_dir(weights, "test"), items=items, units=("normalised",),
+            split="test", alignment=alignment,
+        )  # fmt: skip
+        rows = [r for r in rows if "dataset" in r and r["units"] == "normalised"]
+        if not rows:
+            raise StudyError(f"{weights}: the test-set evaluation ({alignment}) returned no row")
+        samples = sum(int(r["samples"]) for r in rows)
+        result[key] = sum(float(r[metric]) * int(r["samples"]) for r in rows) / samples
+    return {**result, "samples": samples, "split": "test"}
+
+
+def held_out_table(runs: Sequence[RunResult], metric: str = "l1") -> str:
+    """Markdown: the final checkpoints on the test set, per factor-level group and PE: seeds,
+    the primary endpoint (``metric``) and the secondary (:data:`SCENE_ALIGNED`), mean +- std
+    over seeds; empty when no run has a test row."""
+    aligned = SCENE_ALIGNED.format(metric=metric)
+    cells: dict[tuple[str, str], list[dict]] = {}
+    for r in runs:
+        if r.test and metric in r.test:
+            cells.setdefault((r.group, r.pe), []).append(r.test)
+    if not cells:
+        return ""
+    with_group = any(group != "all" for group, _ in cells)
+    rows = []
+    for (group, pe), tests in cells.items():
+        primary = np.array([t[metric] for t in tests])
+        secondary = np.array([t[aligned] for t in tests if aligned in t])
+        rows.append([
+            *([group] if with_group else []), pe, len(tests), _mean_std(primary),
+            _mean_std(secondary) if len(secondary) == len(tests) else "-",
+            ", ".join(sorted({str(t["samples"]) for t in tests})),
+        ])  # fmt: skip
+    headers = [*(["group"] if with_group else []), "PE", "seeds", f"test {metric}",
+               f"test {metric}, scene-aligned", "samples"]  # fmt: skip
+    return "\n".join([
+        "### Test set (final checkpoint, evaluated once)\n", markdown_table(headers, rows), "",
+        f"Primary endpoint: test {metric} at the normalised scale. Secondary: after per-sample "
+        "median scaling (one scale for all views of a sample), descriptive.", "",
+    ])  # fmt: skip
 
 
 def _scores(run_dir: Path, metric: str, rows: list[dict] | None = None) -> dict[int, float]:
@@ -686,6 +726,8 @@ def run_study(
         table += "\n" + factorial_effects(done, study.design, study.metric)
     for factor in study.contrasts:
         table += "\n" + level_contrasts(done, factor, list(study.factors[factor]), study.metric)
+    if study.test_set and (tests := held_out_table(done, study.metric)):
+        table += "\n" + tests
     if study.select:
         factor, tie = _parse_select(study.select, study.factors)
         table += "\n" + selection_table(
