@@ -72,6 +72,22 @@ def test_data_tools_index_splits_and_bench(tmp_path):
     assert [val[i]["frames"] for i in range(2)] == [s["frames"] for s in content["scenes"]]
     train = build_dataset("megasynth", tmp_path / "m", "train", **common)
     assert len(train) == 2 and not set(train.index.scenes) & set(val.index.scenes)
+    # The test fold: drawn from what val.json does not name, then held out of train too.
+    text = run("make_splits.py", "--dataset", "megasynth", "--root", str(tmp_path / "m"),
+               "--split", "test", "--num-scenes", "1", "--num-views", "3", "--seed", "1",
+               "--cache-dir", cache, "--out", str(tmp_path / "splits"))  # fmt: skip
+    test_file = json.loads((tmp_path / "splits" / "megasynth" / "test.json").read_text())
+    assert test_file["split"] == "test" and len(test_file["scenes"]) == 1
+    test = build_dataset("megasynth", tmp_path / "m", "test", **common)
+    assert not set(test.index.scenes) & set(val.index.scenes)
+    train = build_dataset("megasynth", tmp_path / "m", "train", **common)
+    assert len(train) == 1 and not set(train.index.scenes) & set(test.index.scenes)
+    refused = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "make_splits.py"), "--dataset", "arkitscenes",
+         "--csv", "x.csv", "--split", "test"], capture_output=True, text=True,
+    )  # fmt: skip
+    assert refused.returncode != 0 and len(refused.stderr.strip().splitlines()) == 1
+    assert "--split test: arkitscenes has no test fold" in refused.stderr
 
 
 def test_arkitscenes_official_validation_split_is_shipped():

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -19,16 +20,26 @@ from mvdepth.utils.io import write_text_atomic
 
 
 def sample_split(
-    dataset: MultiViewDataset, num_scenes: int | None, num_views: int, seed: int = 0
+    dataset: MultiViewDataset,
+    num_scenes: int | None,
+    num_views: int,
+    seed: int = 0,
+    *,
+    split: str = "val",
+    exclude: Iterable[str] = (),
 ) -> dict:
     """Draw ``num_scenes`` scenes (all when None) of ``dataset`` and fix ``num_views`` frames each.
 
     Frames come from the dataset's own sampling mode (``random``, ``window`` or ``overlap``)
     with one generator per scene, so the file does not depend on the order of drawing.
+    ``split`` names the fold the file is for (``val`` or ``test``); scenes in ``exclude`` (the
+    other fold's) are never drawn, so the two folds are disjoint.
     """
+    excluded = set(exclude)
+    candidates = [i for i in range(len(dataset)) if dataset.index.scenes[i] not in excluded]
     rng = np.random.default_rng(seed)
-    count = len(dataset) if num_scenes is None else min(num_scenes, len(dataset))
-    positions = np.sort(rng.choice(len(dataset), size=count, replace=False))
+    count = len(candidates) if num_scenes is None else min(num_scenes, len(candidates))
+    positions = np.sort(rng.choice(candidates, size=count, replace=False))
     scenes = []
     for position in positions:
         frame_rng = np.random.default_rng([seed, int(position)])
@@ -37,7 +48,7 @@ def sample_split(
         scenes.append({"scene": entry.scene, "frames": [entry.frames[i] for i in chosen]})
     return {
         "dataset": dataset.name,
-        "split": "val",
+        "split": split,
         "seed": seed,
         "num_views": num_views,
         "sampling": dataset.sampling,
