@@ -261,6 +261,11 @@ def test_grid_writes_rows_and_resumes(tmp_path, monkeypatch):
     }  # fmt: skip
     table = (out / "table.md").read_text()
     assert "| none |" in table and "| gta |" in table and "| chance |" in table
+    none = next(r for r in rows if r["encoding"] == "none")
+    ratio = none["final_error"] / none["chance"]
+    assert f"- `none` on translation: lowest final error / chance {ratio:.3f} over 1 seeds" in table
+    verdict = "passes" if ratio >= 0.95 else "FAILS"
+    assert f"{verdict} (>= 0.95)" in table
     # Again: nothing runs (rows present are skipped); a new seed runs only its two rows.
     monkeypatch.setattr(probe, "run_probe", lambda *a, **k: pytest.fail("ran a finished row"))
     again = run_grid(out, [0], **kwargs)

@@ -624,10 +624,13 @@ def run_grid(
     motions: Sequence[str] = MOTIONS,
     config: ProbeConfig | None = None,
     jobs: int = 1,
-    progress: Callable[[str], None] | None = print,
+    progress: Callable[[str], None] | None = None,
 ) -> dict:
     """Run every encoding x motion x seed not yet in ``out/results.jsonl``, append each row as
-    it finishes, then write ``out/table.md``. Returns ``{"ran", "skipped", "table"}``."""
+    it finishes, then write ``out/table.md``. Returns ``{"ran", "skipped", "table"}``.
+
+    ``progress``: where each run's line goes (e.g. ``tqdm.write``), beside a progress bar with
+    an ETA; None runs silently."""
     config = config or ProbeConfig()
     config.check()
     seeds = list(seeds)
@@ -648,22 +651,28 @@ def run_grid(
     ]
     skipped = len(labels) * len(motions) * len(seeds) - len(todo)
 
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(todo), desc="probe runs", unit="run", disable=progress is None)
+
     def record(row: dict) -> None:
         append_jsonl(results, [row])
+        bar.update(1)
         if progress:
             progress(format_result(row))
 
-    if jobs <= 1 or len(todo) <= 1:
-        for encoding, motion, seed in todo:
-            record(run_probe(encoding, motion, seed, config))
-    else:
-        import multiprocessing
+    with bar:
+        if jobs <= 1 or len(todo) <= 1:
+            for encoding, motion, seed in todo:
+                record(run_probe(encoding, motion, seed, config))
+        else:
+            import multiprocessing
 
-        context = multiprocessing.get_context("spawn")  # no fork of a process with an OpenMP pool
-        with ProcessPoolExecutor(jobs, mp_context=context, initializer=_limit_threads) as pool:
-            futures = [pool.submit(_grid_worker, (*item, config)) for item in todo]
-            for future in as_completed(futures):
-                record(future.result())
+            context = multiprocessing.get_context("spawn")  # no fork of a process with OpenMP
+            with ProcessPoolExecutor(jobs, mp_context=context, initializer=_limit_threads) as pool:
+                futures = [pool.submit(_grid_worker, (*item, config)) for item in todo]
+                for future in as_completed(futures):
+                    record(future.result())
     table = grid_table(read_results(results, config), labels, list(motions))
     write_text_atomic(out / "table.md", table)
     return {"ran": len(todo), "skipped": skipped, "table": table}
@@ -682,6 +691,30 @@ def _mean_std(values: list[float]) -> str:
     return f"{np.mean(values):.4f} ± {np.std(values, ddof=1):.4f}"
 
 
+NEGATIVE_CONTROLS = ("none", "qk=P+2D;vo=none")
+"""Encodings with no camera in the value-output stream: camera-free under routing ``source``."""
+CONTROL_PASS = 0.95
+"""A control passes when every seed's final error is at least this fraction of chance
+(amendment 1 of the protocol)."""
+
+
+def control_check(rows: Sequence[Mapping]) -> list[str]:
+    """Markdown lines: per negative control and motion, the lowest final error / chance over
+    its seeds, and whether the control passes (:data:`CONTROL_PASS`)."""
+    lines = []
+    for control in NEGATIVE_CONTROLS:
+        for motion in MOTIONS:
+            cell = [r for r in rows if r["encoding"] == control and r["motion"] == motion]
+            if cell:
+                ratio = min(r["final_error"] / r["chance"] for r in cell)
+                verdict = "passes" if ratio >= CONTROL_PASS else "FAILS"
+                lines.append(
+                    f"- `{control}` on {motion}: lowest final error / chance {ratio:.3f} over "
+                    f"{len(cell)} seeds: {verdict} (>= {CONTROL_PASS:g})"
+                )
+    return ["Negative controls:", "", *lines, ""] if lines else []
+
+
 PROBE_HYPOTHESES = Hypotheses(
     tests=(
         Hypothesis("H2", "dppe_dual", "prope", equivalence=True),
@@ -695,9 +728,9 @@ separately, the six TOSTs at +-2 % of PRoPE's mean final error."""
 
 def grid_table(rows: Sequence[Mapping], encodings: Sequence[str], motions: Sequence[str]) -> str:
     """Markdown: final error (mean ± std over seeds, n) per encoding x motion, the chance error
-    of each motion, how many seeds reached the threshold (median steps), and the protocol's
-    comparisons (:data:`PROBE_HYPOTHESES`, paired by seed, per motion) when the grid has
-    their encodings."""
+    of each motion, how many seeds reached the threshold (median steps), the negative controls'
+    check (:func:`control_check`) and the protocol's comparisons (:data:`PROBE_HYPOTHESES`,
+    paired by seed, per motion) when the grid has their encodings."""
     by_cell: dict[tuple[str, str], list[Mapping]] = {}
     for row in rows:
         by_cell.setdefault((row["encoding"], row["motion"]), []).append(row)
@@ -730,6 +763,7 @@ def grid_table(rows: Sequence[Mapping], encodings: Sequence[str], motions: Seque
             "",
             markdown_table(["encoding", *motions], steps_rows),
             "",
+            *control_check(rows),
             *_comparisons(rows, motions),
         ]
     )

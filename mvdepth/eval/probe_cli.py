@@ -137,9 +137,11 @@ def main(argv: list[str] | None = None) -> None:
             raise ProbeError("--grid needs --out DIR (results.jsonl and table.md go there)")
         encodings = args.encodings or list(GRID_ENCODINGS)
         motions = args.motions or list(MOTIONS)
+        from tqdm.auto import tqdm
+
         result = run_grid(
             args.out, parse_seeds(args.seeds), encodings=encodings, motions=motions,
-            config=config, jobs=args.jobs,
+            config=config, jobs=args.jobs, progress=tqdm.write,
         )  # fmt: skip
         print(result["table"])
         print(
