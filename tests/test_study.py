@@ -534,3 +534,26 @@ def test_a_study_with_a_test_set_records_it_and_tests_its_hypotheses_on_it(tmp_p
     by_seed = {(r["pe"], r["seed"]): r["test"]["l1"] for r in rows}
     mean = np.mean([by_seed["prope", s] - by_seed["rope", s] for s in (0, 1)])
     assert f"| H1a | prope - rope | 2 | {mean:+.4f} |" in table
+
+
+def test_a_study_with_test_curves_records_every_checkpoint_on_the_test_set(tmp_path):
+    """test_curve: true (the protocol's late-training curves) adds every checkpoint's test L1
+    to the run's test row, the final weights at the last step; it needs test_set."""
+    preset = tmp_path / "late.yaml"
+    preset.write_text(
+        "experiment: study_small\npes: [prope]\nseeds: [0]\ntest_set: true\ntest_curve: true\n"
+        "test_items: 3\n"
+        "overrides: [train.steps=4, train.val_every=2, train.save_every=2, data.val.0.items=2,\n"
+        "            data.image_width=28, 'data.val.0.image_size=[28,28]', 'data.views=[2,2]',\n"
+        "            data.val.0.num_views=2, model.backbone.embed_dim=32,\n"
+        "            model.aggregator.embed_dim=32]\n"
+    )
+    out = tmp_path / "study"
+    run_study(Study.load(preset, ["threads_per_run=1"]), out, progress=False)
+    (row,) = read_jsonl(out / "results.jsonl")
+    curve = row["test"]["curve"]
+    assert [step for step, _ in curve] == [2, 4]
+    assert curve[-1][1] == pytest.approx(row["test"]["l1"]) and curve[0][1] != curve[-1][1]
+    preset.write_text(preset.read_text().replace("test_set: true\n", ""))
+    with pytest.raises(study_module.StudyError, match="test_curve: true needs test_set: true"):
+        Study.load(preset)

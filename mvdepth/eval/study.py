@@ -244,6 +244,9 @@ class Study:
     # At most this many test samples per set (None: the test split's own size,
     # :data:`mvdepth.validation.TEST_ITEMS` for synthetic data); for smoke tests only.
     test_items: int | None = None
+    # With test_set: also every checkpoint on the test split, recorded as the test row's
+    # "curve" ([[step, value], ...]): the protocol's late-training test curves, descriptive only.
+    test_curve: bool = False
     # Training overrides of one encoding, after every other override (the protocol's tuned
     # learning rate per encoding): {pe: [overrides]} for every factor level, or
     # {pe: {group: [overrides]}} per combination of factor levels (a group is "setting=orbit",
@@ -257,6 +260,8 @@ class Study:
     def __post_init__(self) -> None:
         parse_hypotheses(self.hypotheses)  # a bad one fails here, before any run starts
         self._check_pe_overrides()
+        if self.test_curve and not self.test_set:
+            raise StudyError("test_curve: true needs test_set: true")
         if self.select:
             _parse_select(self.select, self.factors)
         if self.design:
@@ -587,6 +592,21 @@ def test_result(weights: Path, metric: str, items: int | None = None) -> dict:
     return {**result, "samples": samples, "split": "test"}
 
 
+def held_out_curve(
+    files: Sequence[Path], metric: str, items: int | None = None
+) -> list[list[float]]:
+    """A run's checkpoints (``files``, the final weights last) on the test split:
+    ``[[step, metric], ...]`` at the normalised scale, the final weights at the last step
+    (cached in ``<run>/eval-test`` like :func:`test_result`)."""
+    from mvdepth.eval.evaluate import eval_dir
+
+    rows = evaluate_checkpoints(
+        list(files), eval_dir(files[-1], "test"), items=items, units=("normalised",),
+        split="test",
+    )  # fmt: skip
+    return [[step, value] for step, value in sorted(_scores(Path(), metric, rows).items())]
+
+
 def held_out_table(runs: Sequence[RunResult], metric: str = "l1") -> str:
     """Markdown: the final checkpoints on the test set, per factor-level group and PE: seeds,
     the primary endpoint (``metric``) and the secondary (:data:`SCENE_ALIGNED`), mean +- std
@@ -680,6 +700,10 @@ def run_study(
         result = collect_result(run, out, study.metric, rows)
         if study.test_set:
             result.test = test_result(files.model, study.metric, study.test_items)
+            if study.test_curve:
+                result.test["curve"] = held_out_curve(
+                    files.model_files(), study.metric, study.test_items
+                )
         recorded[_key(run, out)] = result
         _write_results(results, recorded)
 
