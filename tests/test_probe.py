@@ -289,7 +289,7 @@ def test_grid_table_reports_the_protocol_comparisons(tmp_path):
         progress=None,
     )  # fmt: skip
     table = result["table"]
-    assert "### Pre-registered hypotheses: final held-out error" in table
+    assert "### Pre-registered hypotheses: final test error" in table
     rows = read_jsonl(tmp_path / "results.jsonl")
     error = {(r["encoding"], r["motion"], r["seed"]): r["final_error"] for r in rows}
     diff = [error["dppe_dual", "joint", s] - error["prope", "joint", s] for s in range(3)]

@@ -515,3 +515,20 @@ def test_select_levels_follows_the_protocols_rule():
     other = [fake_result("rope", 100, v, {"setting": "lookat", "lr": lv})
              for lv, v in zip(levels, [1.0, 2.0, 3.0], strict=True)]  # fmt: skip
     assert select_levels(other, "lr", levels)[("setting=lookat", "rope")][0] == "3e-4"
+
+
+def test_scores_of_several_sets_are_their_sample_weighted_mean():
+    """A run validated on several sets scores the mean weighted by samples at each step, the
+    final weights at the last step (as its test row does)."""
+    from pathlib import Path
+
+    from mvdepth.eval.study import _scores
+
+    def row(step, dataset, l1, samples):
+        return {"step": step, "dataset": dataset, "units": "normalised", "l1": l1,
+                "samples": samples}  # fmt: skip
+
+    rows = [row(100, "a", 1.0, 10), row(100, "b", 4.0, 30), row(200, "a", 2.0, 10),
+            row(200, "b", 2.0, 30), row(None, "a", 0.5, 10), row(None, "b", 1.5, 30),
+            {"step": 100, "dataset": "a", "units": "metric", "l1": 9.0, "samples": 10}]  # fmt: skip
+    assert _scores(Path(), "l1", rows) == {100: 3.25, 200: 1.25}

@@ -72,9 +72,10 @@ def test_data_tools_index_splits_and_bench(tmp_path):
     assert [val[i]["frames"] for i in range(2)] == [s["frames"] for s in content["scenes"]]
     train = build_dataset("megasynth", tmp_path / "m", "train", **common)
     assert len(train) == 2 and not set(train.index.scenes) & set(val.index.scenes)
-    # The test fold: drawn from what val.json does not name, then held out of train too.
+    # The test fold: drawn from what val.json does not name, then held out of train too. With
+    # val's own seed a plain draw of one scene would be one of val's (scene 3 of 0-3).
     text = run("make_splits.py", "--dataset", "megasynth", "--root", str(tmp_path / "m"),
-               "--split", "test", "--num-scenes", "1", "--num-views", "3", "--seed", "1",
+               "--split", "test", "--num-scenes", "1", "--num-views", "3", "--seed", "0",
                "--cache-dir", cache, "--out", str(tmp_path / "splits"))  # fmt: skip
     test_file = json.loads((tmp_path / "splits" / "megasynth" / "test.json").read_text())
     assert test_file["split"] == "test" and len(test_file["scenes"]) == 1

@@ -269,7 +269,8 @@ class MultiViewDataset(Dataset):
             raise FileNotFoundError(
                 f"{self.name}: no {self.split} split file {default} and the data defines no "
                 f"{self.split} scenes; write it with `python tools/make_splits.py --dataset "
-                f"{self.name} --root {self.root}` (the paper's 2,000 random scenes, seeded) or "
+                f"{self.name} --root {self.root} --split {self.split}` (the paper's 2,000 random "
+                "scenes, seeded) or "
                 "pass split_file="
             )
         held_out: set[str] = set()

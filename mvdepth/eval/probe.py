@@ -45,7 +45,7 @@ representation such as GTA's or PRoPE's gives by construction. Trained with Adam
 mean squared error, fresh random batches every step (data seeded by the run's seed, model by the
 seed too: runs of one seed see the same batches whatever the encoding), warm-up then cosine
 decay. Steps to threshold: the first evaluation step (every ``eval_every`` steps) at which the
-held-out error is at most ``threshold`` (default 10 %) times chance.
+validation error is at most ``threshold`` (default 10 %) times the validation set's chance.
 
 :func:`run_grid` runs encodings x motions x seeds, appends one JSON row per run to
 ``results.jsonl`` (rows present are skipped: resumable) and writes ``table.md``.
@@ -673,7 +673,13 @@ def run_grid(
                 futures = [pool.submit(_grid_worker, (*item, config)) for item in todo]
                 for future in as_completed(futures):
                     record(future.result())
-    table = grid_table(read_results(results, config), labels, list(motions))
+    # The table reads the rows of this grid only (a results file may hold other seeds' rows).
+    rows = [
+        row
+        for row in read_results(results, config)
+        if row["seed"] in seeds and row["encoding"] in labels and row["motion"] in motions
+    ]
+    table = grid_table(rows, labels, list(motions))
     write_text_atomic(out / "table.md", table)
     return {"ran": len(todo), "skipped": skipped, "table": table}
 
@@ -706,8 +712,10 @@ def control_check(rows: Sequence[Mapping]) -> list[str]:
         for motion in MOTIONS:
             cell = [r for r in rows if r["encoding"] == control and r["motion"] == motion]
             if cell:
-                ratio = min(r["final_error"] / r["chance"] for r in cell)
-                verdict = "passes" if ratio >= CONTROL_PASS else "FAILS"
+                ratios = [r["final_error"] / r["chance"] for r in cell]
+                ratio = min(ratios)  # a diverged seed (NaN) fails the control
+                passes = all(math.isfinite(x) for x in ratios) and ratio >= CONTROL_PASS
+                verdict = "passes" if passes else "FAILS"
                 lines.append(
                     f"- `{control}` on {motion}: lowest final error / chance {ratio:.3f} over "
                     f"{len(cell)} seeds: {verdict} (>= {CONTROL_PASS:g})"
@@ -778,4 +786,4 @@ def _comparisons(rows: Sequence[Mapping], motions: Sequence[str]) -> list[str]:
         if row["motion"] in values:
             by_seed = values[row["motion"]].setdefault(row["encoding"], {})
             by_seed[row["seed"]] = row["final_error"]
-    return [hypotheses_table(values, PROBE_HYPOTHESES, source="final held-out error")]
+    return [hypotheses_table(values, PROBE_HYPOTHESES, source="final test error")]

@@ -642,17 +642,20 @@ def _scores(run_dir: Path, metric: str, rows: list[dict] | None = None) -> dict[
     from ``rows`` (one evaluation's: the files as they are, one settings) where given."""
     if rows is None:
         rows = read_jsonl(RunDir(run_dir).eval / "results.jsonl")
-    scores: dict[int, float] = {}
-    final = None
+    # Several validation sets: their mean weighted by samples, as test_result's.
+    sums: dict[int | None, list[float]] = {}
     for r in rows:
         if "dataset" not in r or r["units"] != "normalised":
             continue
-        if r["step"] is None:
-            final = r[metric]
-        else:
-            scores[int(r["step"])] = r[metric]
-    if final is not None and scores:
-        scores[max(scores)] = final  # the exported weights are the last checkpoint's
+        step = None if r["step"] is None else int(r["step"])
+        weight = int(r.get("samples") or 1)
+        total = sums.setdefault(step, [0.0, 0])
+        total[0] += float(r[metric]) * weight
+        total[1] += weight
+    scores = {step: value / count for step, (value, count) in sums.items() if step is not None}
+    if None in sums and scores:
+        value, count = sums[None]
+        scores[max(scores)] = value / count  # the exported weights are the last checkpoint's
     return scores
 
 
