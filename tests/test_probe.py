@@ -297,3 +297,7 @@ def test_grid_table_reports_the_protocol_comparisons(tmp_path):
     line = next(x for x in table.splitlines() if x.startswith("| H2 | joint |"))
     assert f"{sum(diff) / 3:+.4f}" in line
     assert "over the 4 difference tests" in table
+    from PIL import Image
+
+    with Image.open(tmp_path / "probe.png") as picture:  # the grid as a figure, one panel a motion
+        assert picture.format == "PNG" and picture.width > picture.height > 100

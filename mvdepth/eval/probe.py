@@ -681,7 +681,43 @@ def run_grid(
     ]
     table = grid_table(rows, labels, list(motions))
     write_text_atomic(out / "table.md", table)
+    if rows:
+        plot_grid(rows, labels, list(motions), out / "probe.png")
     return {"ran": len(todo), "skipped": skipped, "table": table}
+
+
+def plot_grid(
+    rows: Sequence[Mapping], encodings: Sequence[str], motions: Sequence[str], path: Path
+) -> Path:
+    """The grid as a picture: per motion (a panel), each encoding's final test error over its
+    seeds (dots; the bar is their mean), relative to chance (the dashed line at 1), on a log
+    axis. Written atomically as PNG."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(3.2 * len(motions), 0.35 * len(encodings) + 1.4), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(1, len(motions), sharey=True, squeeze=False)[0]
+    for ax, motion in zip(axes, motions, strict=True):
+        for y, encoding in enumerate(encodings):
+            cell = [r for r in rows if r["encoding"] == encoding and r["motion"] == motion]
+            ratios = np.array([r["final_error"] / r["chance"] for r in cell], dtype=float)
+            ratios = ratios[np.isfinite(ratios) & (ratios > 0)]
+            if len(ratios):
+                ax.barh(y, ratios.mean(), color="0.85", height=0.7)
+                ax.plot(ratios, np.full(len(ratios), y), "o", ms=3, color="C0", alpha=0.7)
+        ax.axvline(1.0, ls="--", color="k", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_title(motion)
+        ax.set_xlabel("final test error / chance")
+        ax.grid(axis="x", which="both", alpha=0.3)
+    axes[0].set_yticks(range(len(encodings)), encodings)
+    axes[0].invert_yaxis()
+    path = Path(path)
+    partial = path.with_name(path.name + ".partial")
+    figure.savefig(partial, dpi=120, format="png")
+    partial.replace(path)
+    return path
 
 
 def _limit_threads() -> None:
