@@ -305,6 +305,25 @@ def test_hypotheses_without_pairs_keep_their_family_size():
     )
 
 
+def test_a_registered_setting_without_runs_keeps_its_tests_in_the_families():
+    """hypotheses.settings: a registered setting that has no run yet (the protocol's S2 while
+    it is suspended) counts its tests with p = 1, so S1's Holm correction is over all ten."""
+    values = {
+        "setting=orbit": {"rope": {0: 1.0, 1: 1.1, 2: 1.2}, "prope": {0: 0.8, 1: 0.85, 2: 0.9}}
+    }
+    plan = parse_hypotheses({**PLAN, "settings": ["setting=orbit", "setting=lookat"]})
+    outcomes = evaluate_hypotheses(values, plan)
+    assert [(o.setting, o.hypothesis.id) for o in outcomes] == [
+        ("setting=orbit", "H1a"), ("setting=orbit", "H2"),
+        ("setting=lookat", "H1a"), ("setting=lookat", "H2"),
+    ]  # fmt: skip
+    h1a = outcomes[0]
+    assert h1a.p_holm == pytest.approx(min(1.0, 4 * h1a.difference.p))
+    assert all(o.verdict == "not tested" for o in outcomes[1:])
+    with pytest.raises(StudyError, match="settings must be a list"):
+        parse_hypotheses({**PLAN, "settings": "setting=orbit"})
+
+
 def test_hypotheses_with_non_finite_values_are_not_tested():
     values = {"all": {"rope": {0: 1.0, 1: math.nan}, "prope": {0: 0.8, 1: 0.9}}}
     plan = parse_hypotheses({"tests": [{"id": "H1a", "encoding": "prope", "reference": "rope"}]})

@@ -1084,15 +1084,18 @@ class Hypothesis:
 @dataclass(frozen=True)
 class Hypotheses:
     """A preset's ``hypotheses``: its tests, the equivalence margin as a fraction of the
-    reference's mean (``0.02``: +-2 %; needed when a test has ``equivalence``) and the
-    family-wise level of Holm's correction."""
+    reference's mean (``0.02``: +-2 %; needed when a test has ``equivalence``), the
+    family-wise level of Holm's correction, and the registered ``settings`` (factor-level
+    groups such as ``"setting=orbit"``) whose tests belong to the families even when the grid
+    has no run of them (then they count with p = 1: the families keep their registered size)."""
 
     tests: tuple[Hypothesis, ...]
     equivalence_margin: float | None = None
     alpha: float = 0.05
+    settings: tuple[str, ...] = ()
 
 
-_HYPOTHESES_KEYS = ("tests", "equivalence_margin", "alpha")
+_HYPOTHESES_KEYS = ("tests", "equivalence_margin", "alpha", "settings")
 _TEST_KEYS = tuple(f.name for f in fields(Hypothesis))
 
 
@@ -1156,7 +1159,12 @@ def parse_hypotheses(data) -> Hypotheses | None:
     alpha = data.get("alpha", 0.05)
     if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0 < alpha < 1:
         raise StudyError(f"hypotheses: alpha must be in (0, 1), got {alpha!r}")
-    return Hypotheses(tuple(tests), None if margin is None else float(margin), float(alpha))
+    settings = data.get("settings", [])
+    if not isinstance(settings, list) or not all(isinstance(s, str) for s in settings):
+        raise StudyError(f"hypotheses: settings must be a list of groups, got {settings!r}")
+    return Hypotheses(
+        tuple(tests), None if margin is None else float(margin), float(alpha), tuple(settings)
+    )
 
 
 @dataclass(frozen=True)
@@ -1203,8 +1211,10 @@ def evaluate_hypotheses(
         of ``values``, tests inner, in the order of ``plan``), each paired on the seeds that
         both its encodings have. The two Holm families are every difference test, and every
         equivalence test, of all settings; a test that cannot be made (fewer than 2 pairs)
-        counts in its family with p = 1, so the family keeps its pre-registered size.
+        counts in its family with p = 1, so the family keeps its pre-registered size; so do the
+        tests of a registered setting (:attr:`Hypotheses.settings`) that ``values`` lacks.
     """
+    values = {**values, **{s: {} for s in plan.settings if s not in values}}
     rows = []
     for setting, by_pe in values.items():
         for h in plan.tests:
