@@ -252,12 +252,18 @@ def test_cli_bad_arguments_are_one_line(argv, message, capsys):
 
 def test_grid_writes_rows_and_resumes(tmp_path, monkeypatch):
     out = tmp_path / "grid"
-    kwargs = dict(encodings=["none", "gta"], motions=["translation"], config=TINY, progress=None)
+    kwargs = dict(
+        encodings=["none", "gta", "qk=P+2D;vo=none"],
+        motions=["translation"],
+        config=TINY,
+        progress=None,
+    )
     first = run_grid(out, [0], **kwargs)
-    assert (first["ran"], first["skipped"]) == (2, 0)
+    assert (first["ran"], first["skipped"]) == (3, 0)
     rows = read_jsonl(out / "results.jsonl")
     assert {(r["encoding"], r["motion"], r["seed"]) for r in rows} == {
-        ("none", "translation", 0), ("gta", "translation", 0)
+        ("none", "translation", 0), ("gta", "translation", 0),
+        ("qk=KRt+2D;vo=none", "translation", 0),
     }  # fmt: skip
     table = (out / "table.md").read_text()
     assert "| none |" in table and "| gta |" in table and "| chance |" in table
@@ -266,11 +272,12 @@ def test_grid_writes_rows_and_resumes(tmp_path, monkeypatch):
     assert f"- `none` on translation: lowest final error / chance {ratio:.3f} over 1 seeds" in table
     verdict = "passes" if ratio >= 0.95 else "FAILS"
     assert f"{verdict} (>= 0.95)" in table
-    # Again: nothing runs (rows present are skipped); a new seed runs only its two rows.
+    assert "- `qk=KRt+2D;vo=none` on translation: lowest final error / chance" in table
+    # Again: nothing runs (rows present are skipped).
     monkeypatch.setattr(probe, "run_probe", lambda *a, **k: pytest.fail("ran a finished row"))
     again = run_grid(out, [0], **kwargs)
-    assert (again["ran"], again["skipped"]) == (2 - 2, 2)
-    assert len(read_jsonl(out / "results.jsonl")) == 2
+    assert (again["ran"], again["skipped"]) == (0, 3)
+    assert len(read_jsonl(out / "results.jsonl")) == 3
     # Rows made with other settings are refused, not mixed into the table.
     with pytest.raises(ProbeError, match="other settings"):
         run_grid(out, [0], **{**kwargs, "config": replace(TINY, steps=7)})

@@ -744,7 +744,8 @@ def control_check(rows: Sequence[Mapping]) -> list[str]:
     """Markdown lines: per negative control and motion, the lowest final error / chance over
     its seeds, and whether the control passes (:data:`CONTROL_PASS`)."""
     lines = []
-    for control in NEGATIVE_CONTROLS:
+    # Rows are labelled as encoding_label writes the spec ("qk=P+2D" reads "qk=KRt+2D").
+    for control in (encoding_label(probe_encoding(c)) for c in NEGATIVE_CONTROLS):
         for motion in MOTIONS:
             cell = [r for r in rows if r["encoding"] == control and r["motion"] == motion]
             if cell:
