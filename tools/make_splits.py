@@ -62,8 +62,10 @@ def main() -> None:
             splits_dir=args.out / "none",  # never read the split being written
         )  # fmt: skip
         other = args.out / args.dataset / ("test.json" if args.split == "val" else "val.json")
-        exclude = [s["scene"] for s in read_split_file(other)["scenes"]] if other.exists() else []
-        if not other.exists():
+        if other.exists():
+            exclude = [s["scene"] for s in read_split_file(other)["scenes"]]
+        else:
+            exclude = []
             print(f"note: no {other}; a later draw of that fold will avoid this one's scenes")
         content = sample_split(
             dataset, count, args.num_views, args.seed, split=args.split, exclude=exclude

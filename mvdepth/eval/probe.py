@@ -71,7 +71,7 @@ from mvdepth.eval.study import Hypotheses, Hypothesis, hypotheses_table
 from mvdepth.geometry.camera import invert_extrinsics, make_extrinsics, rotation_translation
 from mvdepth.pe import PEContext, parse_stream, resolve_encoding
 from mvdepth.pe.spec import EncodingSpec
-from mvdepth.utils.io import append_jsonl, read_jsonl, write_text_atomic
+from mvdepth.utils.io import append_jsonl, atomic_path, read_jsonl, write_text_atomic
 from mvdepth.utils.markdown import markdown_table
 
 MOTIONS = ("rotation", "translation", "joint")
@@ -413,7 +413,7 @@ class _Block(nn.Module):
         else:
             # One key per query: the softmax (of any score grouping) is exactly 1 on it, so
             # attention is a gather of the encoded values; q and k cannot matter.
-            _, _, v = context.encode(q, k, v)
+            v = context.encode_values(v)
             index = key_index[:, None, :, None].expand(B, self.heads, N, v.shape[-1])
             attended = context.decode(v.gather(2, index))
         return attended.transpose(1, 2).reshape(B, N, W)
@@ -713,11 +713,9 @@ def plot_grid(
         ax.grid(axis="x", which="both", alpha=0.3)
     axes[0].set_yticks(range(len(encodings)), encodings)
     axes[0].invert_yaxis()
-    path = Path(path)
-    partial = path.with_name(path.name + ".partial")
-    figure.savefig(partial, dpi=120, format="png")
-    partial.replace(path)
-    return path
+    with atomic_path(path) as partial:
+        figure.savefig(partial, dpi=120, format="png")
+    return Path(path)
 
 
 def _limit_threads() -> None:

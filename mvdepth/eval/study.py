@@ -328,15 +328,23 @@ class Study:
             compose([f"experiment={study.experiment}", *study.overrides, *extra])
         return study
 
+    def level_combinations(self) -> list[tuple[dict[str, str], list[str]]]:
+        """Every combination of factor levels, ``({factor: level}, its overrides)``, in the
+        preset's order (one empty combination without factors)."""
+        names = list(self.factors)
+        return [
+            (
+                {n: level for n, (level, _) in zip(names, combination, strict=True)},
+                [o for _, extra in combination for o in extra],
+            )
+            for combination in itertools.product(*(self.factors[n].items() for n in names))
+        ]
+
     @property
     def groups(self) -> list[str]:
         """The grid's combinations of factor levels (:attr:`RunSpec.group`), ``["all"]``
         without factors."""
-        names = list(self.factors)
-        return [
-            _group(dict(zip(names, combination, strict=True)))
-            for combination in itertools.product(*(list(self.factors[n]) for n in names))
-        ]
+        return [_group(levels) for levels, _ in self.level_combinations()]
 
     def extra_overrides(self, pe: str, group: str) -> list[str]:
         """The :attr:`pe_overrides` of encoding ``pe`` in factor-level group ``group``."""
@@ -381,12 +389,8 @@ class Study:
     def runs(self, out: Path) -> list[RunSpec]:
         """Every run of the grid: factors outermost, then seeds, then encodings, so that a
         study stopped part-way has every encoding of the first seeds (a paired comparison)."""
-        names = list(self.factors)
-        grids = [list(self.factors[n].items()) for n in names]
         runs = []
-        for combination in itertools.product(*grids) if names else [()]:
-            levels = {n: level for n, (level, _) in zip(names, combination, strict=True)}
-            factor_overrides = [o for _, extra in combination for o in extra]
+        for levels, factor_overrides in self.level_combinations():
             folder = out.joinpath(*(f"{n}-{lv}" for n, lv in levels.items()))
             for seed in self.seeds:
                 for pe in self.pes:
@@ -584,11 +588,10 @@ def test_result(weights: Path, metric: str, items: int | None = None) -> dict:
             [weights], eval_dir(weights, "test"), items=items, units=("normalised",),
             split="test", alignment=alignment,
         )  # fmt: skip
-        rows = [r for r in rows if "dataset" in r and r["units"] == "normalised"]
-        if not rows:
+        means = _means_by_step(rows, metric)  # one file: one step
+        if not means:
             raise StudyError(f"{weights}: the test-set evaluation ({alignment}) returned no row")
-        samples = sum(int(r["samples"]) for r in rows)
-        result[key] = sum(float(r[metric]) * int(r["samples"]) for r in rows) / samples
+        (result[key], samples), *_ = means.values()
     return {**result, "samples": samples, "split": "test"}
 
 
@@ -642,7 +645,16 @@ def _scores(run_dir: Path, metric: str, rows: list[dict] | None = None) -> dict[
     from ``rows`` (one evaluation's: the files as they are, one settings) where given."""
     if rows is None:
         rows = read_jsonl(RunDir(run_dir).eval / "results.jsonl")
-    # Several validation sets: their mean weighted by samples, as test_result's.
+    means = _means_by_step(rows, metric)
+    scores = {step: value for step, (value, _) in means.items() if step is not None}
+    if None in means and scores:
+        scores[max(scores)] = means[None][0]  # the exported weights are the last checkpoint's
+    return scores
+
+
+def _means_by_step(rows: list[dict], metric: str) -> dict[int | None, tuple[float, int]]:
+    """``{step: (metric, samples)}`` of an evaluation's normalised-scale rows (step None: the
+    final weights), a checkpoint on several sets scoring their mean weighted by samples."""
     sums: dict[int | None, list[float]] = {}
     for r in rows:
         if "dataset" not in r or r["units"] != "normalised":
@@ -652,11 +664,7 @@ def _scores(run_dir: Path, metric: str, rows: list[dict] | None = None) -> dict[
         total = sums.setdefault(step, [0.0, 0])
         total[0] += float(r[metric]) * weight
         total[1] += weight
-    scores = {step: value / count for step, (value, count) in sums.items() if step is not None}
-    if None in sums and scores:
-        value, count = sums[None]
-        scores[max(scores)] = value / count  # the exported weights are the last checkpoint's
-    return scores
+    return {step: (value / count, int(count)) for step, (value, count) in sums.items()}
 
 
 def run_study(
@@ -990,12 +998,13 @@ def selection_table(
 ) -> str:
     """Markdown: :func:`select_levels` as a table, per encoding the final validation ``metric``
     at each level and the chosen level."""
+    chosen = select_levels(runs, factor, levels, tie)
+    with_rest = any(rest != "all" for rest, _ in chosen)
     rows = []
-    for (rest, pe), (level, means) in select_levels(runs, factor, levels, tie).items():
+    for (rest, pe), (level, means) in chosen.items():
         cells = [f"{means[lv]:.4f}" if lv in means else "-" for lv in levels]
-        where = [] if rest == "all" else [rest]
+        where = [rest] if with_rest else []
         rows.append([*where, pe, *cells, level or f"(waiting for {len(levels) - len(means)} runs)"])
-    with_rest = any(rest != "all" for rest, _ in select_levels(runs, factor, levels, tie))
     headers = [*(["group"] if with_rest else []), "PE", *(f"{factor}={lv}" for lv in levels),
                f"chosen {factor}"]  # fmt: skip
     return "\n".join([

@@ -377,13 +377,19 @@ class PEContext:
         """
         self._check_qkv(q, k, v)
         to5, restore, with_camera = self._layout(q, frame)
-        qk, vo = self.qk, self.vo
+        qk = self.qk
         if not qk.stream.is_identity:
             q = restore(self._apply(qk, to5(q), "first", with_camera))
             k = restore(self._apply(qk, to5(k), "second", with_camera))
-        if not vo.stream.is_identity:
-            v = restore(self._apply(vo, to5(v), "first", with_camera))
-        return q, k, v
+        return q, k, self.encode_values(v, frame=frame)
+
+    def encode_values(self, v: Tensor, *, frame: bool = False) -> Tensor:
+        """The value-output stream's input transform alone (layouts as :meth:`encode`): for a
+        kernel whose weights do not depend on the scores, e.g. one key per query."""
+        if self.vo.stream.is_identity:
+            return v
+        to5, restore, with_camera = self._layout(v, frame)
+        return restore(self._apply(self.vo, to5(v), "first", with_camera))
 
     def decode(self, out: Tensor, *, frame: bool = False) -> Tensor:
         """Apply the value-output stream's output transform to an attention result."""
